@@ -22,3 +22,4 @@ mafnet_stereo:
     image_transport: "raw"      # raw, compressed (read-only)
     qos_reliability: "best_effort"   # best_effort, reliable (read-only)
     qos_depth: 5                # 1..100 (read-only)
+    warmup_size: ""             # HxW of the camera images, e.g. "480x640": warm up at start; empty = off (read-only)

@@ -19,7 +19,7 @@ from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
-OVERRIDES = ("model_path", "device", "image_transport")
+OVERRIDES = ("model_path", "device", "image_transport", "warmup_size")
 
 
 def _node(context):
@@ -52,5 +52,7 @@ def generate_launch_description():
         DeclareLaunchArgument("model_path", default_value="", description="checkpoint (empty: params_file's)"),
         DeclareLaunchArgument("device", default_value="", description="auto, cpu, cuda, cuda:N (empty: params_file's)"),
         DeclareLaunchArgument("image_transport", default_value="", description="raw or compressed (empty: params_file's)"),
+        DeclareLaunchArgument("warmup_size", default_value="",
+                              description="HxW of the camera images: warm up at start (empty: params_file's)"),
         OpaqueFunction(function=_node),
     ])

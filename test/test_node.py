@@ -330,7 +330,8 @@ def test_parameters_through_services(ros, random_checkpoint, est, tmp_path):
         descs = {d.name: d for d in call(DescribeParameters, "describe_parameters", names=list(PARAMETERS)).descriptors}
         for name, (default, _) in PARAMETERS.items():
             assert descs[name].description, name
-            assert descs[name].read_only == (name in ("queue_size", "image_transport", "qos_reliability", "qos_depth"))
+            read_only = ("queue_size", "image_transport", "qos_reliability", "qos_depth", "warmup_size")
+            assert descs[name].read_only == (name in read_only), name
         assert descs["input_scale"].floating_point_range[0].to_value == 1.0
         assert descs["qos_depth"].integer_range[0].from_value == 1
         assert descs["num_threads"].type == ParameterType.PARAMETER_INTEGER
@@ -677,3 +678,31 @@ def test_reliable_input_qos_override(ros, random_checkpoint):
         for pub, msg in zip(pubs, frame(left, right, 1001 * S)):
             pub.publish(msg)
         assert probe.wait_for(1001 * S, timeout=1.5) is None
+
+
+def test_warmup_at_start(ros, random_checkpoint):
+    """warmup_size runs the model at start (off the executor: the node answers meanwhile) and is
+    reported in /diagnostics; the first frame then needs no set-up. A malformed size stops the
+    start with the reason."""
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    with pytest.raises(ValueError, match="warmup_size '640': give the camera's image size as HxW"):
+        MafnetStereoNode(namespace="/t_warm_bad", parameter_overrides=[
+            Parameter("model_path", value=str(random_checkpoint)), Parameter("warmup_size", value="640")])
+    left, right = stereo_pair(seed=3)
+    with running("/t_warm", random_checkpoint, warmup_size="64x128") as (node, probe):
+        got = []
+        probe.create_subscription(DiagnosticArray, "/diagnostics", got.append, 10)
+        assert wait_until(lambda: node.warmup_s is not None, 30.0), "the warm-up did not finish"
+        assert node.warmup_s > 0
+
+        def warm_value():
+            for m in reversed(got):
+                for s in m.status:
+                    if s.name == "mafnet_stereo: stereo":
+                        return dict((kv.key, kv.value) for kv in s.values).get("warm-up")
+            return None
+        assert wait_until(lambda: (warm_value() or "").startswith("64x128 in "), 5.0), warm_value()
+        probe.send(*frame(left, right, 900 * S))
+        assert probe.wait_for(900 * S) is not None
+        assert node.processed == 1

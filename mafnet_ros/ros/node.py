@@ -111,12 +111,27 @@ PARAMETERS = {
     "qos_reliability": ("best_effort", _desc("input QoS reliability (best_effort also hears reliable publishers)",
                                              read_only=True, constraints="best_effort, reliable")),
     "qos_depth": (5, _desc("input QoS history depth", read_only=True, int_range=(1, 100))),
+    "warmup_size": ("", _desc("HxW of the camera images (e.g. 480x640): at start the model runs twice on a "
+                              "blank pair of that size off the executor, so that CUDA/cuDNN set-up, algorithm "
+                              "choice and CUDA graph capture are not paid by the first frame; empty = off",
+                              read_only=True, constraints="empty or HxW")),
 }
 MODEL_PARAMETERS = ("model_path", "device", "backend", "precision", "cuda_graphs")
 SYNC_PARAMETERS = ("approximate_sync", "approximate_sync_tolerance_seconds")
 OUTPUT_PARAMETERS = ("publish_depth", "publish_points", "publish_confidence", "depth_encoding", "min_depth",
                      "max_depth")
 DEVICE_RE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
+SIZE_RE = re.compile(r"^\s*(\d+)\s*[xX]\s*(\d+)\s*$")
+
+
+def parse_size(text: str) -> tuple[int, int] | None:
+    """(height, width) from "HxW" (warmup_size), None for ""; ValueError otherwise."""
+    if not text.strip():
+        return None
+    m = SIZE_RE.match(text)
+    if not m or not (0 < int(m[1]) <= 16384 and 0 < int(m[2]) <= 16384):
+        raise ValueError(f"warmup_size {text!r}: give the camera's image size as HxW, e.g. 480x640 (or empty)")
+    return int(m[1]), int(m[2])
 
 
 def model_key(values: dict) -> tuple:
@@ -184,6 +199,10 @@ def validate(values: dict, changed=None) -> str | None:
         return f"image_transport {values['image_transport']!r}: use raw or compressed"
     if values["qos_reliability"] not in ("best_effort", "reliable"):
         return f"qos_reliability {values['qos_reliability']!r}: use best_effort or reliable"
+    try:
+        parse_size(values["warmup_size"])
+    except ValueError as e:
+        return str(e)
     return None
 
 
@@ -209,7 +228,10 @@ class MafnetStereoNode(Node):
         self.dropped = 0
         self.processed = 0
         self._last_stamp = None
-        self._last_size = None  # (height, width) of the last processed frame: a new model warms up at it
+        # (height, width) of the last processed frame, at start warmup_size: a new model warms up at it
+        self._last_size = parse_size(values["warmup_size"])
+        self.warmup_s = None  # seconds the start-up warm-up took, once done
+        self._warmup_status = "off" if self._last_size is None else "running"
         self._period = {"inputs": [0, 0, 0, 0], "pairs": 0, "outputs": 0, "latency": [], "saturated": None}
         self._loaded = self._requested = model_key(values)  # running / last asked for
         self._last_model_error = ""
@@ -238,6 +260,9 @@ class MafnetStereoNode(Node):
         self.add_post_set_parameters_callback(self._after_set)
         self._worker = threading.Thread(target=self._work, name="mafnet_inference", daemon=True)
         self._worker.start()
+        if self._last_size is not None:
+            threading.Thread(target=self._warmup, args=(est, self._last_size, values["input_scale"]),
+                             name="mafnet_warmup", daemon=True).start()
         self._connect_timer = self.create_timer(CONNECT_PERIOD_S, self._connect)
         self._diag_timer = self.create_timer(1.0, self._diagnostics)
         self._diag_t = time.monotonic()
@@ -323,6 +348,19 @@ class MafnetStereoNode(Node):
         self.get_logger().info(
             f"model swapped in: {path or '(shipped weights)'} on {est.device} ({backend}, {precision}, "
             f"cuda_graphs {cuda_graphs}, num_threads {num_threads}), loaded in {time.monotonic() - t0:.2f} s")
+
+    def _warmup(self, est, size: tuple[int, int], input_scale: float) -> None:
+        """Start-up warm-up (warmup_size) off the executor; a frame arriving meanwhile waits for
+        the estimator's lock, as it would for the first-frame set-up anyway."""
+        try:
+            est.input_scale = input_scale
+            self.warmup_s = est.warmup(*size, runs=2)
+            self._warmup_status = f"{size[0]}x{size[1]} in {self.warmup_s:.2f} s"
+            self.get_logger().info(f"warmed up at {size[0]}x{size[1]} (input_scale {input_scale}) "
+                                   f"in {self.warmup_s:.2f} s")
+        except Exception as e:  # noqa: BLE001 - a failed warm-up leaves the node as it would be without one
+            self._warmup_status = f"failed: {type(e).__name__}: {e}"
+            self._warn("warmup", f"warm-up at {size[0]}x{size[1]} {self._warmup_status}")
 
     # --- inputs ---------------------------------------------------------------------------------
     def _make_sync(self, v: dict):
@@ -474,6 +512,7 @@ class MafnetStereoNode(Node):
             "device": str(est.device), "backend": est.backend,
             "model": str(est.metadata.get("path", "")), "last_model_error": self._last_model_error or "none",
             "subscribed": bool(self._subs),
+            "warm-up": self._warmup_status,
         }
         status = DiagnosticStatus(level=level, name=f"{self.get_name()}: stereo", message=message,
                                   hardware_id=str(est.device),
