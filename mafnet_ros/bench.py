@@ -35,8 +35,9 @@ QUICK = {"sizes": "64x128", "variants": "baseline", "backends": "torch", "scales
          "max_seconds": 5.0}
 TARGET_SIZE = "384x1248"
 MATMUL_N = 2048
-# bench backend -> (StereoEstimator backend, cuda_graphs)
-BENCH_BACKENDS = {"torch": ("torch", False), "onnxruntime": ("onnxruntime", False), "torch-cudagraphs": ("torch", True)}
+# bench backend -> (StereoEstimator backend, cuda_graphs, torch_compile)
+BENCH_BACKENDS = {"torch": ("torch", False, False), "onnxruntime": ("onnxruntime", False, False),
+                  "torch-compile": ("torch", False, True), "torch-cudagraphs": ("torch", True, False)}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -196,8 +197,9 @@ def network_size(height: int, width: int, scale: float, divisor: int = 32) -> tu
 
 
 def backends_for(device: torch.device, spec: str) -> list[str]:
-    """torch and onnxruntime everywhere, plus torch-cudagraphs (the torch backend replayed as CUDA
-    graphs, ``StereoEstimator(cuda_graphs=True)``) on CUDA; or the given comma list."""
+    """torch, torch-compile (``StereoEstimator(torch_compile=True)``) and onnxruntime everywhere,
+    plus torch-cudagraphs (the torch backend replayed as CUDA graphs, ``cuda_graphs=True``) on
+    CUDA; or the given comma list."""
     if spec != "auto":
         names = [b.strip() for b in spec.split(",") if b.strip()]
         bad = [b for b in names if b not in BENCH_BACKENDS]
@@ -206,7 +208,7 @@ def backends_for(device: torch.device, spec: str) -> list[str]:
         if "torch-cudagraphs" in names and device.type != "cuda":
             raise ValueError("torch-cudagraphs needs a CUDA device")
         return names
-    return ["torch", "onnxruntime"] + (["torch-cudagraphs"] if device.type == "cuda" else [])
+    return ["torch", "torch-compile", "onnxruntime"] + (["torch-cudagraphs"] if device.type == "cuda" else [])
 
 
 def precisions_for(device: torch.device, backend: str, spec: str) -> list[str]:
@@ -321,9 +323,9 @@ def run(args) -> dict:
             for precision in precisions_for(device, backend, args.precisions):
                 t0 = time.perf_counter()
                 log(f"mafnet {variant} {backend} {precision}: setting up ...")
-                est_backend, cuda_graphs = BENCH_BACKENDS[backend]
+                est_backend, cuda_graphs, torch_compile = BENCH_BACKENDS[backend]
                 est = StereoEstimator(model, device=str(device), backend=est_backend, num_threads=args.threads,
-                                      precision=precision, cuda_graphs=cuda_graphs)
+                                      precision=precision, cuda_graphs=cuda_graphs, torch_compile=torch_compile)
                 setup_s = time.perf_counter() - t0
                 node_done = set()
                 for scale in scales:
@@ -334,7 +336,8 @@ def run(args) -> dict:
                         if (nh, nw) not in flops_cache:
                             flops_cache[(nh, nw)] = model_flops(est.model, nh, nw, device)
                         flops = flops_cache[(nh, nw)]
-                        est.predict(left, right)  # first call at this size (allocations, ORT shape plans)
+                        # first call at this size: allocations, ORT shape plans, torch.compile's compilation
+                        first_s = _timed(est.predict, left, right)
 
                         def frame():
                             dt = _timed(est.predict_with_confidence, left, right)
@@ -352,6 +355,7 @@ def run(args) -> dict:
                             "network_size": f"{nh}x{nw}", **lat, "model_median_ms": net["median_ms"],
                             "model_p95_ms": net["p95_ms"], "flops": flops, "flop_rate": rate,
                             "matmul_fraction": rate / mm, "peak_mib": mem.peak_mib, "setup_s": setup_s,
+                            "first_call_s": first_s,
                             "weights": weights,
                             "providers": est.providers if backend == "onnxruntime" else None})
                         if not args.no_node and scale == 1.0 and (h, w) not in node_done and not _node_measured(report, h, w):
@@ -439,16 +443,18 @@ def format_table(report: dict) -> str:
              + ", ".join(f"{k} {v['flops_per_s'] / 1e9:.1f} GFLOP/s" for k, v in report["matmul"].items())
              + " (% mm: of the rate in the row's precision)",
              "",
-             f"{'method':<16} {'backend':<11} {'prec':<5} {'scale':>5} {'size':>9} {'net size':>9} {'median ms':>10} "
-             f"{'p95 ms':>9} {'fps':>7} {'model ms':>9} {'GFLOP':>7} {'GFLOP/s':>8} {'% mm':>5} {'peak MiB':>9}"]
+             f"{'method':<16} {'backend':<16} {'prec':<5} {'scale':>5} {'size':>9} {'net size':>9} {'median ms':>10} "
+             f"{'p95 ms':>9} {'fps':>7} {'model ms':>9} {'GFLOP':>7} {'GFLOP/s':>8} {'% mm':>5} {'peak MiB':>9} "
+             f"{'1st call s':>10}"]
     for r in report["results"]:
         def f(key, fmt, scale=1.0):
             v = r.get(key)
             return format(v * scale, fmt) if v is not None else "-"
-        lines.append(f"{r['method']:<16} {r['backend']:<11} {r['precision']:<5} {r['scale']:>5.2f} {r['size']:>9} "
+        lines.append(f"{r['method']:<16} {r['backend']:<16} {r['precision']:<5} {r['scale']:>5.2f} {r['size']:>9} "
                      f"{r['network_size'] or '-':>9} {r['median_ms']:>10.1f} {r['p95_ms']:>9.1f} "
                      f"{r['fps']:>7.2f} {f('model_median_ms', '9.1f'):>9} {f('flops', '7.2f', 1e-9):>7} "
-                     f"{f('flop_rate', '8.1f', 1e-9):>8} {f('matmul_fraction', '5.0%'):>5} {f('peak_mib', '9.0f'):>9}")
+                     f"{f('flop_rate', '8.1f', 1e-9):>8} {f('matmul_fraction', '5.0%'):>5} {f('peak_mib', '9.0f'):>9} "
+                     f"{f('first_call_s', '10.2f'):>10}")
     if report["node_overhead"]:
         lines += ["", "node overhead (StereoPipeline.process on Image messages, depth on, minus the network):"]
         for r in report["node_overhead"]:

@@ -145,11 +145,19 @@ class StereoEstimator:
     :meth:`warmup` at start with the camera's size to keep that off the first frame.
     ``cuda_graphs=True`` (CUDA, torch backend) replays the network as a CUDA graph per input
     size (:class:`CudaGraphNetwork`; the warm-up then also captures it).
+    ``torch_compile=True`` (torch backend, CPU or CUDA) runs the folded model through
+    ``torch.compile`` (Inductor, one graph per padded input size, ``dynamic=False``) with
+    Inductor's ``freezing`` (weights as constants: pre-packed oneDNN convolutions with fused
+    activations on the CPU). Compiling costs tens of seconds per size on the first call
+    (measured on the 2-core Xeon at 384x1248: 23 s fp32, 40 s bf16), so warm up at start; it
+    excludes ``cuda_graphs`` (choose one: both remove per-op overhead, and capturing Inductor's
+    kernels in our own graph is not something we could test without a GPU).
     ``last_network_s`` is the network's time in the last predict (the rest is pre/post-processing).
     """
 
     def __init__(self, model: MAFNet, device: str = "auto", backend: str = "torch", metadata: dict | None = None,
-                 num_threads: int = 0, precision: str = "fp32", cuda_graphs: bool = False):
+                 num_threads: int = 0, precision: str = "fp32", cuda_graphs: bool = False,
+                 torch_compile: bool = False):
         if backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r}: choose one of {BACKENDS}")
         if precision not in PRECISIONS:
@@ -161,6 +169,8 @@ class StereoEstimator:
             raise ValueError(f"precision {precision!r} is available with the torch backend only")
         if cuda_graphs and (self.device.type != "cuda" or backend != "torch"):
             raise ValueError("cuda_graphs needs a CUDA device and the torch backend")
+        if torch_compile and (backend != "torch" or cuda_graphs):
+            raise ValueError("torch_compile needs the torch backend and excludes cuda_graphs")
         self.precision = precision
         self.model = fuse_batchnorm(copy.deepcopy(model).eval()).to(self.device, memory_format=torch.channels_last)
         if self.device.type == "cuda":
@@ -181,10 +191,12 @@ class StereoEstimator:
 
             self._ort = OnnxRuntimeModel.for_model(self.model, self.metadata, device=self.device, num_threads=num_threads)
         self._graphs = CudaGraphNetwork(self._eager_network, self.device) if cuda_graphs else None
+        self.torch_compile = torch_compile
+        self._compiled = torch.compile(self.model, dynamic=False, options={"freezing": True}) if torch_compile else None
 
     @classmethod
     def load(cls, path=None, device: str = "auto", backend: str = "torch", num_threads: int = 0,
-             precision: str = "fp32", cuda_graphs: bool = False) -> "StereoEstimator":
+             precision: str = "fp32", cuda_graphs: bool = False, torch_compile: bool = False) -> "StereoEstimator":
         """Load a checkpoint (None: the shipped weights) onto ``device`` with ``backend``."""
         if path in (None, ""):
             path = default_weights_path()
@@ -196,12 +208,14 @@ class StereoEstimator:
         model, metadata = load_checkpoint(path)
         metadata.setdefault("path", str(path))
         return cls(model, device=device, backend=backend, metadata=metadata, num_threads=num_threads,
-                   precision=precision, cuda_graphs=cuda_graphs)
+                   precision=precision, cuda_graphs=cuda_graphs, torch_compile=torch_compile)
 
     @classmethod
     def from_model(cls, model: MAFNet, device: str = "auto", backend: str = "torch",
-                   precision: str = "fp32", cuda_graphs: bool = False) -> "StereoEstimator":
-        return cls(model, device=device, backend=backend, precision=precision, cuda_graphs=cuda_graphs)
+                   precision: str = "fp32", cuda_graphs: bool = False, torch_compile: bool = False
+                   ) -> "StereoEstimator":
+        return cls(model, device=device, backend=backend, precision=precision, cuda_graphs=cuda_graphs,
+                   torch_compile=torch_compile)
 
     @property
     def providers(self) -> list[str]:
@@ -244,9 +258,10 @@ class StereoEstimator:
 
     def _eager_network(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         low = self.precision != "fp32"
+        model = self.model if self._compiled is None else self._compiled
         with torch.inference_mode(), torch.autocast(self.device.type, PRECISIONS[self.precision], enabled=low,
                                                     cache_enabled=False):
-            out = self.model(left, right, aux=True)
+            out = model(left, right, aux=True)
         return out["d1"], out["confidence"]  # float32 under autocast too (MAFNet.forward)
 
     def predict_with_confidence(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

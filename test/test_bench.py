@@ -35,7 +35,7 @@ def test_numbers_are_consistent(quick_report):
         assert 0 < r["median_ms"] <= r["p95_ms"] + 1e-9
         assert r["fps"] == pytest.approx(1e3 / r["mean_ms"], rel=1e-6)  # throughput: frames / total time
     for r in nets:
-        assert r["flops"] > 0
+        assert r["flops"] > 0 and r["first_call_s"] > 0
         # The network runs inside predict: its time cannot exceed the whole call's.
         assert r["model_median_ms"] <= r["median_ms"] * 1.05
         assert r["flop_rate"] == pytest.approx(r["flops"] / (r["model_median_ms"] / 1e3), rel=1e-6)
@@ -82,7 +82,7 @@ def test_bad_size_is_a_clear_error(capsys):
 
 def test_backends_for_the_device(capsys):
     cpu = torch.device("cpu")
-    assert bench.backends_for(cpu, "auto") == ["torch", "onnxruntime"]
+    assert bench.backends_for(cpu, "auto") == ["torch", "torch-compile", "onnxruntime"]
     assert bench.backends_for(cpu, "torch, onnxruntime") == ["torch", "onnxruntime"]
     with pytest.raises(ValueError, match="unknown backend"):
         bench.backends_for(cpu, "tensorrt")

@@ -209,3 +209,28 @@ def test_cuda_graph_replay_matches_eager(precision):
         np.testing.assert_array_equal(np.isnan(a), np.isnan(b))
         np.testing.assert_allclose(a[np.isfinite(a)], b[np.isfinite(b)], atol=1e-3 if precision == "fp32" else 5e-2)
     assert len(graphed._graphs.graphs) == 2
+
+
+def test_torch_compile_needs_torch_and_excludes_cuda_graphs():
+    model = _model_with_trained_looking_bn("baseline")
+    with pytest.raises(ValueError, match="torch_compile needs the torch backend"):
+        StereoEstimator.from_model(model, device="cpu", backend="onnxruntime", torch_compile=True)
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="needs a GPU"))])
+def test_torch_compile_matches_eager(device):
+    """The Inductor-compiled, frozen network gives the eager one's disparity and confidence (the
+    first call compiles, ~30 s here; the second runs the compiled graph on new inputs)."""
+    model = _model_with_trained_looking_bn()
+    eager = StereoEstimator.from_model(model, device=device)
+    compiled = StereoEstimator.from_model(model, device=device, torch_compile=True)
+    rng = np.random.default_rng(4)
+    for _ in range(2):
+        left = rng.integers(0, 255, (64, 128, 3), dtype=np.uint8)
+        right = np.roll(left, -6, axis=1)
+        (a, ca), (b, cb) = eager.predict_with_confidence(left, right), compiled.predict_with_confidence(left, right)
+        both = np.isfinite(a) & np.isfinite(b)
+        assert both.mean() > 0.1 and (np.isfinite(a) != np.isfinite(b)).mean() < 0.01  # NaN rules at the edges
+        np.testing.assert_allclose(a[both], b[both], atol=2e-3)
+        np.testing.assert_allclose(ca, cb, atol=1e-4)

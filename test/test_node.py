@@ -680,17 +680,25 @@ def test_reliable_input_qos_override(ros, random_checkpoint):
         assert probe.wait_for(1001 * S, timeout=1.5) is None
 
 
-def test_warmup_at_start(ros, random_checkpoint):
+def test_warmup_at_start_compiles(ros, random_checkpoint, est):
     """warmup_size runs the model at start (off the executor: the node answers meanwhile) and is
-    reported in /diagnostics; the first frame then needs no set-up. A malformed size stops the
-    start with the reason."""
+    reported in /diagnostics; with torch_compile that is where the compilation happens, and the
+    first frame then gets the compiled network's disparity (the eager one's within 2e-3 px). A
+    malformed size stops the start with the reason; torch_compile with cuda_graphs or onnxruntime
+    is refused."""
     from diagnostic_msgs.msg import DiagnosticArray
+
+    from mafnet_ros.ros.node import validate
+
+    defaults = {name: default for name, (default, _) in PARAMETERS.items()}
+    for other in ({"backend": "onnxruntime"}, {"cuda_graphs": True}):
+        assert "torch_compile" in validate({**defaults, **other, "torch_compile": True}, changed=set(other))
 
     with pytest.raises(ValueError, match="warmup_size '640': give the camera's image size as HxW"):
         MafnetStereoNode(namespace="/t_warm_bad", parameter_overrides=[
             Parameter("model_path", value=str(random_checkpoint)), Parameter("warmup_size", value="640")])
     left, right = stereo_pair(seed=3)
-    with running("/t_warm", random_checkpoint, warmup_size="64x128") as (node, probe):
+    with running("/t_warm", random_checkpoint, warmup_size="64x128", torch_compile=True) as (node, probe):
         got = []
         probe.create_subscription(DiagnosticArray, "/diagnostics", got.append, 10)
         assert wait_until(lambda: node.warmup_s is not None, 30.0), "the warm-up did not finish"
@@ -703,6 +711,8 @@ def test_warmup_at_start(ros, random_checkpoint):
                         return dict((kv.key, kv.value) for kv in s.values).get("warm-up")
             return None
         assert wait_until(lambda: (warm_value() or "").startswith("64x128 in "), 5.0), warm_value()
+        assert node._pipeline.estimator._compiled is not None
         probe.send(*frame(left, right, 900 * S))
-        assert probe.wait_for(900 * S) is not None
-        assert node.processed == 1
+        d = probe.wait_for(900 * S)
+        assert d is not None and node.processed == 1
+        np.testing.assert_allclose(disp(d), expected(est, left, right, 0.0), atol=2e-3)

@@ -16,7 +16,7 @@ Choices:
   own key). Callbacks only hand off.
 - Parameters are validated in the on-set callback and applied in the post-set callback (the
   Jazzy ``set_parameters_callback`` demo). ``model_path``/``device``/``backend``/``precision``/
-  ``cuda_graphs`` changes (and
+  ``cuda_graphs``/``torch_compile`` changes (and
   ``num_threads`` with onnxruntime, whose session fixes its thread count when created) are
   checked synchronously: the file must exist and be a readable, non-empty file, the device
   usable, the backend known, the precision and CUDA graphs possible there; a bad value is
@@ -88,6 +88,9 @@ PARAMETERS = {
     "precision": ("fp32", _desc("network precision with the torch backend: fp32; bf16; fp16 (CUDA only). Live",
                                 constraints="fp32, bf16, fp16")),
     "cuda_graphs": (False, _desc("replay the network as a CUDA graph per input size (CUDA, torch backend). Live")),
+    "torch_compile": (False, _desc("run the network through torch.compile (Inductor, frozen weights; torch backend, "
+                                   "not with cuda_graphs). Compiles per input size on first use (tens of "
+                                   "seconds): set warmup_size. Live")),
     "num_threads": (0, _desc("CPU threads for inference; 0 = library default. Live (with onnxruntime: a new "
                              "session, built off the executor and swapped in)", int_range=(0, 256))),
     "input_scale": (1.0, _desc("run the network on the pair downscaled by this factor, disparity scaled back "
@@ -116,7 +119,7 @@ PARAMETERS = {
                               "choice and CUDA graph capture are not paid by the first frame; empty = off",
                               read_only=True, constraints="empty or HxW")),
 }
-MODEL_PARAMETERS = ("model_path", "device", "backend", "precision", "cuda_graphs")
+MODEL_PARAMETERS = ("model_path", "device", "backend", "precision", "cuda_graphs", "torch_compile")
 SYNC_PARAMETERS = ("approximate_sync", "approximate_sync_tolerance_seconds")
 OUTPUT_PARAMETERS = ("publish_depth", "publish_points", "publish_confidence", "depth_encoding", "min_depth",
                      "max_depth")
@@ -186,6 +189,8 @@ def validate(values: dict, changed=None) -> str | None:
         return f"precision fp16 needs a CUDA device (device {values['device']!r} is {device}): use fp32 or bf16"
     if values["precision"] != "fp32" and values["backend"] != "torch":
         return f"precision {values['precision']} is available with backend torch only"
+    if values["torch_compile"] and (values["backend"] != "torch" or values["cuda_graphs"]):
+        return "torch_compile needs backend torch and excludes cuda_graphs (choose one)"
     if values["cuda_graphs"] and (device.type != "cuda" or values["backend"] != "torch"):
         return f"cuda_graphs needs a CUDA device and backend torch (device is {device}, backend {values['backend']})"
     if not 0.1 < values["input_scale"] <= 1.0:
@@ -239,7 +244,7 @@ class MafnetStereoNode(Node):
         self._load_lock = threading.Lock()
         est = StereoEstimator.load(values["model_path"] or None, values["device"], values["backend"],
                                    values["num_threads"], precision=values["precision"],
-                                   cuda_graphs=values["cuda_graphs"])
+                                   cuda_graphs=values["cuda_graphs"], torch_compile=values["torch_compile"])
         self._pipeline = StereoPipeline(est, self._pipeline_settings(values))
         self._estimator_settings = self._est_settings(values)
         self._threads_applied = values["num_threads"]
@@ -316,18 +321,18 @@ class MafnetStereoNode(Node):
         and kept for /diagnostics (``last_model_error``); see the module docstring for why the
         set itself cannot wait for this.
         """
-        path, device, backend, precision, cuda_graphs, _ = wanted
+        path, device, backend, precision, cuda_graphs, torch_compile, _ = wanted
         with self._load_lock:
             if generation != self._load_generation:
                 return
             t0 = time.monotonic()
             try:
                 est = StereoEstimator.load(path or None, device, backend, num_threads, precision=precision,
-                                           cuda_graphs=cuda_graphs)
+                                           cuda_graphs=cuda_graphs, torch_compile=torch_compile)
                 if self._last_size is not None:  # the first frame on the new model is not the slow one
                     est.warmup(*self._last_size, runs=1)
             except Exception as e:  # noqa: BLE001 - any load failure keeps the old model
-                old_path, old_device, old_backend, _, _, old_threads = self._loaded
+                old_path, old_device, old_backend, *_, old_threads = self._loaded
                 why = (f"could not load model {path or '(shipped weights)'} on {device} with {backend} "
                        f"(num_threads {num_threads}): {type(e).__name__}: {e}; "
                        f"keeping {old_path or '(shipped weights)'} on {old_device} with {old_backend}")
@@ -347,7 +352,7 @@ class MafnetStereoNode(Node):
             self._last_model_error = ""
         self.get_logger().info(
             f"model swapped in: {path or '(shipped weights)'} on {est.device} ({backend}, {precision}, "
-            f"cuda_graphs {cuda_graphs}, num_threads {num_threads}), loaded in {time.monotonic() - t0:.2f} s")
+            f"cuda_graphs {cuda_graphs}, torch_compile {torch_compile}, num_threads {num_threads}), loaded in {time.monotonic() - t0:.2f} s")
 
     def _warmup(self, est, size: tuple[int, int], input_scale: float) -> None:
         """Start-up warm-up (warmup_size) off the executor; a frame arriving meanwhile waits for
