@@ -508,8 +508,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sizes", default=DEFAULT_SIZES, help="HEIGHTxWIDTH list (default %(default)s)")
     p.add_argument("--variants", default="baseline,affa,mafnet")
     p.add_argument("--backends", default="auto",
-                   help="comma list of torch, onnxruntime, torch-cudagraphs, or auto (the first two; all "
-                        "three on CUDA)")
+                   help="comma list of torch, torch-compile, onnxruntime, torch-cudagraphs, or auto (the "
+                        "first three; all four on CUDA)")
     p.add_argument("--precisions", default="auto",
                    help="fp32,fp16,bf16 or auto (fp32, and bf16 for torch on a CPU with native bf16; fp32, fp16, "
                         "bf16 for torch on CUDA)")
