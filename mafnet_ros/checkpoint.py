@@ -65,7 +65,8 @@ def save_checkpoint(model: torch.nn.Module, path, metadata: dict | None = None, 
     half=True stores floating-point tensors as float16 (the shipped weights; loaded back as float32).
     """
     bare = unwrap(model)
-    state = {k: (v.half() if half and v.is_floating_point() else v).detach().cpu() for k, v in bare.state_dict().items()}
+    state = {k: (v.half() if half and v.is_floating_point() else v).detach().cpu().contiguous()  # plain layout on disk
+             for k, v in bare.state_dict().items()}
     payload = {"format": FORMAT, "version": 1, "config": bare.config.to_dict(), "state_dict": state,
                "metadata": dict(metadata or {}), **extra}
     path = Path(path)

@@ -279,6 +279,9 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
             print(f"initialised from {cfg.init}", file=sys.stderr)
     if cfg.sync_bn and device.type == "cuda" and world > 1:
         model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
+    # channels-last (NHWC) weights and inputs: oneDNN's and cuDNN's preferred layout; measured on
+    # the 2-core Xeon, batch 4 at 128x256 with bf16: 0.61 vs 0.66 s per step
+    model = model.to(memory_format=torch.channels_last)
     ddp_model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[local_rank] if device.type == "cuda" else None) if world > 1 else model
     summary = {"step": step, "world": world}
     if step >= cfg.steps:
@@ -327,8 +330,8 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
     if last.is_file():
         prev_wall = float(read_checkpoint(last).get("metadata", {}).get("wall_time_s", 0.0))
     for batch in loader:
-        left = batch["left"].to(device, non_blocking=True)
-        right = batch["right"].to(device, non_blocking=True)
+        left = batch["left"].to(device, non_blocking=True).contiguous(memory_format=torch.channels_last)
+        right = batch["right"].to(device, non_blocking=True).contiguous(memory_format=torch.channels_last)
         gt = batch["disparity"].to(device, non_blocking=True)
         valid = batch["valid"].to(device, non_blocking=True)
         with torch.autocast(device.type, dtype=amp_dtype, enabled=use_amp or use_bf16):
