@@ -259,7 +259,10 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
     out = Path(cfg.out)
     last = out / "last.pt"
     set_seed(cfg.seed)
-    model = MAFNet(MAFNetConfig(variant=cfg.variant, max_disparity=cfg.max_disparity)).to(device)
+    # channels-last (NHWC) weights and inputs: oneDNN's and cuDNN's preferred layout; measured on
+    # the 2-core Xeon, batch 4 at 128x256 with bf16: 0.61 vs 0.66 s per step
+    model = MAFNet(MAFNetConfig(variant=cfg.variant, max_disparity=cfg.max_disparity)).to(
+        device, memory_format=torch.channels_last)
     opt, sched = make_optimizer(model, cfg)
     step = 0
     if last.is_file():
@@ -279,9 +282,6 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
             print(f"initialised from {cfg.init}", file=sys.stderr)
     if cfg.sync_bn and device.type == "cuda" and world > 1:
         model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
-    # channels-last (NHWC) weights and inputs: oneDNN's and cuDNN's preferred layout; measured on
-    # the 2-core Xeon, batch 4 at 128x256 with bf16: 0.61 vs 0.66 s per step
-    model = model.to(memory_format=torch.channels_last)
     ddp_model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[local_rank] if device.type == "cuda" else None) if world > 1 else model
     summary = {"step": step, "world": world}
     if step >= cfg.steps:

@@ -116,7 +116,8 @@ PARAMETERS = {
     "qos_depth": (5, _desc("input QoS history depth", read_only=True, int_range=(1, 100))),
     "warmup_size": ("", _desc("HxW of the camera images (e.g. 480x640): at start the model runs twice on a "
                               "blank pair of that size off the executor, so that CUDA/cuDNN set-up, algorithm "
-                              "choice and CUDA graph capture are not paid by the first frame; empty = off",
+                              "choice, CUDA graph capture and torch_compile's compilation are not paid by the "
+                              "first frame; empty = off",
                               read_only=True, constraints="empty or HxW")),
 }
 MODEL_PARAMETERS = ("model_path", "device", "backend", "precision", "cuda_graphs", "torch_compile")
@@ -352,7 +353,8 @@ class MafnetStereoNode(Node):
             self._last_model_error = ""
         self.get_logger().info(
             f"model swapped in: {path or '(shipped weights)'} on {est.device} ({backend}, {precision}, "
-            f"cuda_graphs {cuda_graphs}, torch_compile {torch_compile}, num_threads {num_threads}), loaded in {time.monotonic() - t0:.2f} s")
+            f"cuda_graphs {cuda_graphs}, torch_compile {torch_compile}, num_threads {num_threads}), "
+            f"loaded in {time.monotonic() - t0:.2f} s")
 
     def _warmup(self, est, size: tuple[int, int], input_scale: float) -> None:
         """Start-up warm-up (warmup_size) off the executor; a frame arriving meanwhile waits for
