@@ -73,6 +73,23 @@ def cpu_has_bf16() -> bool:
     return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
+def inductor_compiler_problem(device: torch.device) -> str | None:
+    """Why torch.compile's Inductor cannot build CPU kernels here (no C++ compiler), or None.
+    Asks Inductor's own compiler search (private, so a changed torch skips the check)."""
+    if device.type != "cpu":
+        return None  # CUDA kernels are Triton's; it reports its own problems
+    try:
+        from torch._inductor.cpp_builder import get_cpp_compiler
+    except ImportError:
+        return None
+    try:
+        get_cpp_compiler()
+    except Exception as e:  # noqa: BLE001 - InvalidCxxCompiler and friends
+        return (f"torch_compile on the CPU needs a C++ compiler for Inductor ({type(e).__name__}: {e}); "
+                f"install g++ (Debian/Ubuntu: build-essential) or set CXX")
+    return None
+
+
 def default_weights_path() -> Path:
     """The shipped checkpoint inside the installed package (importlib.resources)."""
     return Path(str(resources.files("mafnet_ros").joinpath(DEFAULT_WEIGHTS)))
@@ -171,6 +188,8 @@ class StereoEstimator:
             raise ValueError("cuda_graphs needs a CUDA device and the torch backend")
         if torch_compile and (backend != "torch" or cuda_graphs):
             raise ValueError("torch_compile needs the torch backend and excludes cuda_graphs")
+        if torch_compile and (why := inductor_compiler_problem(self.device)):
+            raise ValueError(why)
         self.precision = precision
         self.model = fuse_batchnorm(copy.deepcopy(model).eval()).to(self.device, memory_format=torch.channels_last)
         if self.device.type == "cuda":

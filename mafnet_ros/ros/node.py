@@ -59,7 +59,8 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from stereo_msgs.msg import DisparityImage
 
 from ..metrics import latency_stats
-from ..inference import BACKENDS, PRECISIONS, StereoEstimator, default_weights_path, resolve_device
+from ..inference import (BACKENDS, PRECISIONS, StereoEstimator, default_weights_path, inductor_compiler_problem,
+                         resolve_device)
 from .pipeline import DEPTH_ENCODINGS, OUTPUT_QOS, InputError, PipelineSettings, StereoPipeline
 from .sync import ApproximateTimeSynchronizer, ExactTimeSynchronizer, header_stamp_ns
 
@@ -192,6 +193,8 @@ def validate(values: dict, changed=None) -> str | None:
         return f"precision {values['precision']} is available with backend torch only"
     if values["torch_compile"] and (values["backend"] != "torch" or values["cuda_graphs"]):
         return "torch_compile needs backend torch and excludes cuda_graphs (choose one)"
+    if values["torch_compile"] and (why := inductor_compiler_problem(device)):
+        return why
     if values["cuda_graphs"] and (device.type != "cuda" or values["backend"] != "torch"):
         return f"cuda_graphs needs a CUDA device and backend torch (device is {device}, backend {values['backend']})"
     if not 0.1 < values["input_scale"] <= 1.0:
