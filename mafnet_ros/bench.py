@@ -208,7 +208,10 @@ def backends_for(device: torch.device, spec: str) -> list[str]:
         if "torch-cudagraphs" in names and device.type != "cuda":
             raise ValueError("torch-cudagraphs needs a CUDA device")
         return names
-    return ["torch", "torch-compile", "onnxruntime"] + (["torch-cudagraphs"] if device.type == "cuda" else [])
+    from .inference import inductor_compiler_problem
+
+    compiled = [] if inductor_compiler_problem(device) else ["torch-compile"]  # no C++ compiler: left out
+    return ["torch", *compiled, "onnxruntime"] + (["torch-cudagraphs"] if device.type == "cuda" else [])
 
 
 def precisions_for(device: torch.device, backend: str, spec: str) -> list[str]:
