@@ -80,13 +80,16 @@ def inductor_compiler_problem(device: torch.device) -> str | None:
         return None  # CUDA kernels are Triton's; it reports its own problems
     try:
         from torch._inductor.cpp_builder import get_cpp_compiler
+        from torch._inductor.exc import InvalidCxxCompiler
     except ImportError:
         return None
     try:
         get_cpp_compiler()
-    except Exception as e:  # noqa: BLE001 - InvalidCxxCompiler and friends
-        return (f"torch_compile on the CPU needs a C++ compiler for Inductor ({type(e).__name__}: {e}); "
+    except InvalidCxxCompiler as e:
+        return (f"torch_compile on the CPU needs a C++ compiler for Inductor ({e}); "
                 f"install g++ (Debian/Ubuntu: build-essential) or set CXX")
+    except Exception:  # noqa: BLE001 - the private API changed: leave the verdict to torch.compile
+        return None
     return None
 
 

@@ -211,14 +211,17 @@ def test_cuda_graph_replay_matches_eager(precision):
     assert len(graphed._graphs.graphs) == 2
 
 
-def test_torch_compile_needs_torch_and_a_compiler(monkeypatch):
+def test_torch_compile_needs_torch_and_a_compiler():
     model = _model_with_trained_looking_bn("baseline")
     with pytest.raises(ValueError, match="torch_compile needs the torch backend"):
         StereoEstimator.from_model(model, device="cpu", backend="onnxruntime", torch_compile=True)
     # a machine without a C++ compiler: Inductor's own search finds none, we say what to install
-    monkeypatch.setattr("torch._inductor.config.cpp.cxx", (None, "/nonexistent/g++"))
+    import torch._inductor.config as inductor_config
+
     from mafnet_ros.inference import inductor_compiler_problem
-    why = inductor_compiler_problem(torch.device("cpu"))
+    with inductor_config.patch({"cpp.cxx": (None, "/nonexistent/g++")}):  # not monkeypatch: it would delete the key
+        why = inductor_compiler_problem(torch.device("cpu"))
+    assert inductor_config.cpp.cxx != (None, "/nonexistent/g++")
     assert why and "needs a C++ compiler" in why
 
 
