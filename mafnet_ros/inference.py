@@ -214,7 +214,9 @@ class StereoEstimator:
             self._ort = OnnxRuntimeModel.for_model(self.model, self.metadata, device=self.device, num_threads=num_threads)
         self._graphs = CudaGraphNetwork(self._eager_network, self.device) if cuda_graphs else None
         self.torch_compile = torch_compile
-        self._compiled = torch.compile(self.model, dynamic=False, options={"freezing": True}) if torch_compile else None
+        # what _eager_network calls: the folded model, or its Inductor-compiled wrapper
+        self._forward = (torch.compile(self.model, dynamic=False, options={"freezing": True}) if torch_compile
+                         else self.model)
 
     @classmethod
     def load(cls, path=None, device: str = "auto", backend: str = "torch", num_threads: int = 0,
@@ -280,10 +282,9 @@ class StereoEstimator:
 
     def _eager_network(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         low = self.precision != "fp32"
-        model = self.model if self._compiled is None else self._compiled
         with torch.inference_mode(), torch.autocast(self.device.type, PRECISIONS[self.precision], enabled=low,
                                                     cache_enabled=False):
-            out = model(left, right, aux=True)
+            out = self._forward(left, right, aux=True)
         return out["d1"], out["confidence"]  # float32 under autocast too (MAFNet.forward)
 
     def predict_with_confidence(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -57,6 +57,15 @@ def expected(est, left, right, off):
     return np.where(np.isfinite(raw), raw - np.float32(off), np.float32(lo - off - 1)).astype(np.float32)
 
 
+def latest_diagnostics(got: list) -> dict | None:
+    """Key/values of the node's newest "mafnet_stereo: stereo" status among the received arrays."""
+    for m in reversed(got):
+        for s in m.status:
+            if s.name == "mafnet_stereo: stereo":
+                return {kv.key: kv.value for kv in s.values}
+    return None
+
+
 def test_outputs_values_over_dds(ros, random_checkpoint, est):
     left, right = stereo_pair()
     with running("/t_values", random_checkpoint) as (node, probe):
@@ -431,11 +440,7 @@ def test_diagnostics(ros, random_checkpoint):
             assert probe.wait_for((400 + k) * S) is not None
 
         def latest():
-            for m in reversed(got):
-                for s in m.status:
-                    if s.name == "mafnet_stereo: stereo":
-                        return {kv.key: kv.value for kv in s.values}
-            return None
+            return latest_diagnostics(got)
         assert wait_until(lambda: latest() is not None and int(latest()["frames processed"]) >= 3, 5.0)
         v = latest()
         for key in ("input rate (Hz)", "output rate (Hz)", "inference latency (ms)", "frames dropped",
@@ -705,13 +710,9 @@ def test_warmup_at_start_compiles(ros, random_checkpoint, est):
         assert node.warmup_s > 0
 
         def warm_value():
-            for m in reversed(got):
-                for s in m.status:
-                    if s.name == "mafnet_stereo: stereo":
-                        return dict((kv.key, kv.value) for kv in s.values).get("warm-up")
-            return None
+            return (latest_diagnostics(got) or {}).get("warm-up")
         assert wait_until(lambda: (warm_value() or "").startswith("64x128 in "), 5.0), warm_value()
-        assert node._pipeline.estimator._compiled is not None
+        assert node._pipeline.estimator.torch_compile
         probe.send(*frame(left, right, 900 * S))
         d = probe.wait_for(900 * S)
         assert d is not None and node.processed == 1
