@@ -242,3 +242,51 @@ def test_torch_compile_matches_eager(device):
         assert both.mean() > 0.1 and (np.isfinite(a) != np.isfinite(b)).mean() < 0.01  # NaN rules at the edges
         np.testing.assert_allclose(a[both], b[both], atol=2e-3)
         np.testing.assert_allclose(ca, cb, atol=1e-4)
+
+
+FAULTS_SCRIPT = """
+import resource, sys, threading
+import numpy as np
+from mafnet_ros.inference import StereoEstimator, retain_freed_memory
+est = StereoEstimator.load(device="cpu", num_threads=2)
+left = np.random.default_rng(0).integers(0, 255, (256, 512, 3), dtype=np.uint8)
+right = np.roll(left, -8, 1)
+out = {}
+def frames():  # in a worker thread, as the node runs the network
+    est.predict(left, right)
+    est.predict(left, right)
+    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(3):
+        est.predict(left, right)
+    out["faults"] = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0) / 3
+t = threading.Thread(target=frames)
+t.start()
+t.join()
+print(retain_freed_memory(), out["faults"])
+"""
+
+
+def _faults_per_frame(retain: bool) -> tuple[bool, float]:
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, MAFNET_RETAIN_FREED_MEMORY="1" if retain else "0")
+    res = subprocess.run([sys.executable, "-c", FAULTS_SCRIPT], env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    applied, faults = res.stdout.split()[-2:]
+    return applied == "True", float(faults)
+
+
+def test_retained_memory_removes_page_faults_per_frame():
+    """retain_freed_memory (applied by a CPU StereoEstimator): the second and later frames at one
+    size reuse the heap instead of page-faulting fresh mmaps (a quarter of the fp32 frame time
+    at 384x1248); the opt-out restores glibc's default. Fresh processes: the setting is per process."""
+    applied, faults = _faults_per_frame(retain=True)
+    if not applied:
+        pytest.skip("not glibc: malloc settings are not applied")
+    applied_off, faults_off = _faults_per_frame(retain=False)
+    assert not applied_off
+    assert faults_off > 2000, f"glibc's default should fault in each frame's large blocks ({faults_off})"
+    # measured: 0 (now and then ~1.5k, a heap extension), default ~25k per frame at 256x512
+    assert faults < faults_off / 5, f"retained: {faults} minor faults per frame, default {faults_off}"
