@@ -17,6 +17,7 @@ configuration) into ``--out``. Never meant to be asserted on: timings depend on 
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import os
 import platform
@@ -87,6 +88,14 @@ def _status_kb(key: str) -> int | None:
     return None
 
 
+def release_free_heap() -> None:
+    """Return malloc's free heap pages to the kernel (glibc ``malloc_trim``; a no-op elsewhere)."""
+    try:
+        ctypes.CDLL(None).malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
 class PeakMemory:
     """Peak memory above the level at entry, in MiB, over the ``with`` block.
 
@@ -107,6 +116,9 @@ class PeakMemory:
             torch.cuda.reset_peak_memory_stats(self.device)
             self.base = torch.cuda.memory_allocated(self.device)
         else:
+            # The estimator keeps freed heap memory resident (inference.retain_freed_memory): give it
+            # back first, or a frame reusing it would show no growth.
+            release_free_heap()
             try:
                 with open("/proc/self/clear_refs", "w") as f:
                     f.write("5")
@@ -300,11 +312,11 @@ def run(args) -> dict:
                      "scales": scales, "runs": args.runs, "warmup": args.warmup, "max_seconds": args.max_seconds},
         "matmul": {}, "results": [], "node_overhead": [],
     }
+    # each precision is compared with the matmul rate in that precision
+    wanted = ["fp32"] + sorted({p for b in backends for p in precisions_for(device, b, args.precisions)} - {"fp32"})
     log(f"matrix-multiply reference ({MATMUL_N}x{MATMUL_N}, {device}) ...")
-    report["matmul"]["fp32"] = {"flops_per_s": matmul_rate(device), "n": MATMUL_N}
-    wanted = {p for b in backends for p in precisions_for(device, b, args.precisions)} - {"fp32"}
-    for name in sorted(wanted):  # each precision is compared with the matmul rate in that precision
-        report["matmul"][name] = {"flops_per_s": matmul_rate(device, PRECISIONS[name]), "n": MATMUL_N}
+    for name in wanted:
+        report["matmul"][name] = {"start": matmul_rate(device, PRECISIONS[name]), "n": MATMUL_N}
     pairs = {(h, w): stereo_pair(h, w) for h, w in sizes}
 
     for baseline in ([] if args.no_opencv else [SGBMBaseline(), BMBaseline()]):
@@ -351,13 +363,12 @@ def run(args) -> dict:
                         lat = latency_stats(s[0] for s in samples)
                         net = latency_stats(s[1] for s in samples)
                         rate = flops / (net["median_ms"] / 1e3)
-                        mm = report["matmul"].get(precision, report["matmul"]["fp32"])["flops_per_s"]
                         report["results"].append({
                             "method": f"MAFNet {variant}", "variant": variant, "backend": backend,
                             "precision": precision, "device": str(device), "scale": scale, "size": f"{h}x{w}",
                             "network_size": f"{nh}x{nw}", **lat, "model_median_ms": net["median_ms"],
                             "model_p95_ms": net["p95_ms"], "flops": flops, "flop_rate": rate,
-                            "matmul_fraction": rate / mm, "peak_mib": mem.peak_mib, "setup_s": setup_s,
+                            "matmul_fraction": None, "peak_mib": mem.peak_mib, "setup_s": setup_s,
                             "first_call_s": first_s,
                             "weights": weights,
                             "providers": est.providers if backend == "onnxruntime" else None})
@@ -371,6 +382,15 @@ def run(args) -> dict:
                                                             "precision": precision, **row})
                             node_done.add((h, w))
                 del est
+    # The hardware's limit is the best rate seen: a shared VM's speed drifts within a run (we saw
+    # one start at half the rate of its end), so the reference is measured again at the end.
+    log("matrix-multiply reference again ...")
+    for name, mm in report["matmul"].items():
+        mm["end"] = matmul_rate(device, PRECISIONS[name])
+        mm["flops_per_s"] = max(mm["start"], mm["end"])
+    for r in report["results"]:
+        if r["flop_rate"] is not None:
+            r["matmul_fraction"] = r["flop_rate"] / report["matmul"][r["precision"]]["flops_per_s"]
     report["targets"] = targets(report)
     return report
 
@@ -443,8 +463,9 @@ def _config_name(r: dict) -> str:
 def format_table(report: dict) -> str:
     lines = [f"device: {report['machine']['device_name']} ({report['machine']['device']}), "
              f"{report['machine']['torch_threads']} torch threads; dense matmul {MATMUL_N}^2: "
-             + ", ".join(f"{k} {v['flops_per_s'] / 1e9:.1f} GFLOP/s" for k, v in report["matmul"].items())
-             + " (% mm: of the rate in the row's precision)",
+             + ", ".join(f"{k} {v['flops_per_s'] / 1e9:.1f} GFLOP/s (start {v['start'] / 1e9:.0f}, end {v['end'] / 1e9:.0f})"
+                         for k, v in report["matmul"].items())
+             + " (% mm: of the best rate in the row's precision)",
              "",
              f"{'method':<16} {'backend':<16} {'prec':<5} {'scale':>5} {'size':>9} {'net size':>9} {'median ms':>10} "
              f"{'p95 ms':>9} {'fps':>7} {'model ms':>9} {'GFLOP':>7} {'GFLOP/s':>8} {'% mm':>5} {'peak MiB':>9} "

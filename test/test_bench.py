@@ -25,8 +25,9 @@ def test_writes_table_json_and_plot(quick_report):
 
 def test_numbers_are_consistent(quick_report):
     _, report = quick_report
-    mm = report["matmul"]["fp32"]["flops_per_s"]
-    assert mm > 1e8  # any CPU of this century multiplies matrices faster than 0.1 GFLOP/s
+    for mm in report["matmul"].values():  # the reference is the best of the run's start and end
+        assert mm["flops_per_s"] == max(mm["start"], mm["end"])
+    assert report["matmul"]["fp32"]["flops_per_s"] > 1e8  # any CPU of this century beats 0.1 GFLOP/s
     methods = {r["method"] for r in report["results"]}
     assert {"OpenCV SGBM", "OpenCV BM"} <= methods, methods
     nets = [r for r in report["results"] if r["variant"]]
