@@ -11,13 +11,13 @@ node in the root namespace, and this node runs in the camera's.
 """
 import os
 
-import yaml
-
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
+
+from mafnet_ros.ros.launch_params import NODE_NAME, camera_remappings, node_parameters
 
 OVERRIDES = ("model_path", "device", "image_transport", "warmup_size")
 
@@ -25,20 +25,11 @@ OVERRIDES = ("model_path", "device", "image_transport", "warmup_size")
 def _node(context):
     value = {name: LaunchConfiguration(name).perform(context) for name in
              ("namespace", "left_namespace", "right_namespace", "params_file") + OVERRIDES}
-    with open(value["params_file"]) as f:
-        entries = yaml.safe_load(f) or {}
-    params = {}
-    for key, entry in entries.items():  # "mafnet_stereo", "/**", "/<ns>/mafnet_stereo", ...
-        if key in ("/**", "**") or key.rstrip("/").split("/")[-1] == "mafnet_stereo":
-            params.update((entry or {}).get("ros__parameters", {}))
-    params.update({k: value[k] for k in OVERRIDES if value[k]})
-    left, right = value["left_namespace"], value["right_namespace"]
-    remappings = [(f"left/{t}", f"{left}/{t}") for t in ("image_rect", "image_rect/compressed", "camera_info")]
-    remappings += [(f"right/{t}", f"{right}/{t}") for t in ("image_rect", "image_rect/compressed", "camera_info")]
     return [Node(
-        package="mafnet_ros", executable="mafnet_stereo", name="mafnet_stereo", namespace=value["namespace"],
-        parameters=[params], remappings=remappings, output="screen",
-        emulate_tty=True,
+        package="mafnet_ros", executable=NODE_NAME, name=NODE_NAME, namespace=value["namespace"],
+        parameters=[node_parameters(value["params_file"], {k: value[k] for k in OVERRIDES})],
+        remappings=camera_remappings(value["left_namespace"], value["right_namespace"]),
+        output="screen", emulate_tty=True,
     )]
 
 

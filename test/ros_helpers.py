@@ -93,8 +93,8 @@ class Probe(Node):
                "confidence": "sensor_msgs.msg.Image"}
 
     def __init__(self, namespace: str, compressed=False, outputs=("disparity", "depth/image", "depth/camera_info"),
-                 reliability=ReliabilityPolicy.RELIABLE):
-        super().__init__("probe", namespace=namespace)
+                 reliability=ReliabilityPolicy.RELIABLE, cli_args=None):
+        super().__init__("probe", namespace=namespace, cli_args=cli_args)
         import importlib
 
         from diagnostic_msgs.msg import DiagnosticArray

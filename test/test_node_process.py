@@ -14,6 +14,7 @@ import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 
+from mafnet_ros.ros.launch_params import camera_remappings, node_parameters
 from ros_helpers import Probe, camera_infos, image_msg, stereo_pair, wait_until
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -27,12 +28,12 @@ def start(*ros_args):
 
 
 @contextlib.contextmanager
-def _probe_of(proc, namespace: str):
+def _probe_of(proc, namespace: str, cli_args=None):
     """A test node spinning in a thread, once the node process has subscribed to it (60 s at most);
     rclpy is shut down on exit."""
     rclpy.init()
     try:
-        probe = Probe(namespace)
+        probe = Probe(namespace, cli_args=cli_args)
         ex = SingleThreadedExecutor()
         ex.add_node(probe)
         thread = threading.Thread(target=ex.spin, daemon=True)
@@ -86,12 +87,75 @@ def test_bad_start_says_why(tmp_path):
     assert "no such file" in out and "Traceback" not in out
 
 
-def test_launch_file_is_valid_python_for_launch_ros():
+def test_launch_file_uses_the_tested_functions():
+    """The launch file (not importable here: no launch_ros) builds its Node from the functions the
+    tests below run, and each argument it overrides is a node parameter."""
+    from mafnet_ros.ros.node import PARAMETERS
+
     src = (ROOT / "launch" / "mafnet_stereo.launch.py").read_text()
     tree = ast.parse(src)
-    names = {n.name for n in tree.body if isinstance(n, ast.FunctionDef)}
-    assert "generate_launch_description" in names
-    assert "executable=\"mafnet_stereo\"" in src and "mafnet_stereo.yaml" in src
+    assert "generate_launch_description" in {n.name for n in tree.body if isinstance(n, ast.FunctionDef)}
+    called = {n.func.id for n in ast.walk(tree) if isinstance(n, ast.Call) and isinstance(n.func, ast.Name)}
+    assert {"node_parameters", "camera_remappings", "Node"} <= called
+    declared = {n.args[0].value for n in ast.walk(tree) if isinstance(n, ast.Call)
+                and getattr(n.func, "id", None) == "DeclareLaunchArgument"}
+    overrides = next(ast.literal_eval(n.value) for n in tree.body if isinstance(n, ast.Assign)
+                     and getattr(n.targets[0], "id", None) == "OVERRIDES")
+    assert set(overrides) <= declared and set(overrides) <= set(PARAMETERS), (overrides, declared)
+    assert {"namespace", "left_namespace", "right_namespace", "params_file"} <= declared
+
+
+def test_node_parameters_from_a_params_file(tmp_path):
+    f = tmp_path / "p.yaml"
+    f.write_text("/**:\n  ros__parameters: {input_scale: 0.5, queue_size: 3}\n"
+                 "other_node:\n  ros__parameters: {input_scale: 0.1}\n"
+                 "/cam/mafnet_stereo:\n  ros__parameters: {queue_size: 7, device: cpu}\n")
+    assert node_parameters(f) == {"input_scale": 0.5, "queue_size": 7, "device": "cpu"}
+    # launch arguments win; an empty one means "the file's"
+    assert node_parameters(f, {"device": "", "model_path": "/m.pt"}) == {
+        "input_scale": 0.5, "queue_size": 7, "device": "cpu", "model_path": "/m.pt"}
+    shipped = node_parameters(ROOT / "config" / "mafnet_stereo.yaml")
+    assert shipped["backend"] == "torch" and len(shipped) > 20
+    f.write_text("mafnet_stereo: [1, 2]\n")
+    with pytest.raises(ValueError, match="no ros__parameters"):
+        node_parameters(f)
+    f.write_text("- a\n")
+    with pytest.raises(ValueError, match="mapping of node names"):
+        node_parameters(f)
+
+
+def test_node_started_as_the_launch_file_starts_it(random_checkpoint, tmp_path):
+    """What launch_ros does with the launch file's Node: the dict of parameters written to a
+    params file under ``/**``, the namespace and the camera remappings as ``--ros-args``. The node
+    then reads the camera's topics in its namespace, publishes there, and applies the overrides
+    (warmup_size, seen in /diagnostics)."""
+    import yaml
+
+    params = node_parameters(ROOT / "config" / "mafnet_stereo.yaml",
+                             {"model_path": str(random_checkpoint), "device": "cpu", "warmup_size": "64x128"})
+    params["num_threads"] = 1
+    f = tmp_path / "launch_params.yaml"
+    f.write_text(yaml.safe_dump({"/**": {"ros__parameters": params}}))
+    remaps = camera_remappings("cam_l", "cam_r")
+    args = ["--params-file", str(f), "-r", "__ns:=/t_launch"]
+    for src, dst in remaps:
+        args += ["-r", f"{src}:={dst}"]
+    proc = start(*args)
+    try:
+        # the probe publishes left/..., remapped the same way onto cam_l/..., cam_r/...
+        probe_args = ["--ros-args"] + [a for src, dst in remaps for a in ("-r", f"{src}:={dst}")]
+        with _probe_of(proc, "/t_launch", cli_args=probe_args) as probe:
+            assert {t for t, _ in probe.get_publisher_names_and_types_by_node("probe", "/t_launch")} >= {
+                "/t_launch/cam_l/image_rect", "/t_launch/cam_r/camera_info"}
+            left, right = stereo_pair()
+            probe.send(image_msg(left, stamp_ns=1), image_msg(right, stamp_ns=1), *camera_infos(stamp_ns=1))
+            d = probe.wait_for(1, timeout=30.0)
+            assert d is not None and d.image.width == left.shape[1]
+            assert wait_until(lambda: (probe.latest_diagnostics() or {}).get("warm-up", "").startswith("64x128 in"),
+                              timeout=10.0), probe.latest_diagnostics()
+    finally:
+        out, stopped = _interrupt(proc)
+    assert stopped and proc.returncode == 0, out
 
 
 def _rss_mb(pid: int) -> float:

@@ -61,10 +61,10 @@ from stereo_msgs.msg import DisparityImage
 from ..metrics import latency_stats
 from ..inference import (BACKENDS, PRECISIONS, StereoEstimator, default_weights_path, inductor_compiler_problem,
                          resolve_device)
+from .launch_params import NODE_NAME
 from .pipeline import DEPTH_ENCODINGS, OUTPUT_QOS, InputError, PipelineSettings, StereoPipeline
 from .sync import ApproximateTimeSynchronizer, ExactTimeSynchronizer, header_stamp_ns
 
-NODE_NAME = "mafnet_stereo"
 THROTTLE_S = 5.0
 CONNECT_PERIOD_S = 0.25
 TIME_JUMP_S = 1.0
