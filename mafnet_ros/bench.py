@@ -101,8 +101,10 @@ class PeakMemory:
 
     CUDA: ``torch.cuda.max_memory_allocated`` after a reset (the caching allocator's tensors).
     CPU: the process's peak resident set (``VmHWM``), reset at entry through
-    ``/proc/self/clear_refs`` ("5", Linux >= 4.0), minus the resident set at entry. Where the reset
-    is refused, ``exact`` is False and the number is an upper bound (the process's lifetime peak).
+    ``/proc/self/clear_refs`` ("5", Linux >= 4.0), minus the resident set at entry; malloc's free
+    heap is returned to the kernel first (:func:`release_free_heap`), since a CPU estimator keeps
+    it resident otherwise and a frame reusing it would show no growth. Where the reset is refused,
+    ``exact`` is False and the number is an upper bound (the process's lifetime peak).
     """
 
     def __init__(self, device: torch.device):
@@ -116,8 +118,6 @@ class PeakMemory:
             torch.cuda.reset_peak_memory_stats(self.device)
             self.base = torch.cuda.memory_allocated(self.device)
         else:
-            # The estimator keeps freed heap memory resident (inference.retain_freed_memory): give it
-            # back first, or a frame reusing it would show no growth.
             release_free_heap()
             try:
                 with open("/proc/self/clear_refs", "w") as f:
