@@ -293,9 +293,10 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
     loader = DataLoader(dataset, batch_sampler=sampler, num_workers=cfg.workers, pin_memory=device.type == "cuda",
                         persistent_workers=False, prefetch_factor=4 if cfg.workers else None)
     writer = None
+    code_sha = git_sha()  # the code this process runs: HEAD may move while it trains
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
-        resolved = dataclasses.asdict(cfg) | {"git_sha": git_sha(), "world_size": world}
+        resolved = dataclasses.asdict(cfg) | {"git_sha": code_sha, "world_size": world}
         (out / "config.yaml").write_text(yaml.safe_dump(resolved, sort_keys=False))
         try:
             from torch.utils.tensorboard import SummaryWriter
@@ -320,7 +321,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
     losses = []
 
     def save(path: Path) -> None:
-        meta = {"training_data": cfg.datasets, "steps": step, "variant": cfg.variant, "git_sha": git_sha(),
+        meta = {"training_data": cfg.datasets, "steps": step, "variant": cfg.variant, "git_sha": code_sha,
                 "wall_time_s": summary.get("wall_time_s", 0.0)}
         save_checkpoint(model, path, metadata=meta, optimizer=opt.state_dict(), scheduler=sched.state_dict(),
                         step=step, rng=rng_state(), train_config=dataclasses.asdict(cfg))
