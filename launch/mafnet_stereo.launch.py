@@ -27,7 +27,7 @@ def _node(context):
              ("namespace", "left_namespace", "right_namespace", "params_file") + OVERRIDES}
     return [Node(
         package="mafnet_ros", executable=NODE_NAME, name=NODE_NAME, namespace=value["namespace"],
-        parameters=[node_parameters(value["params_file"], {k: value[k] for k in OVERRIDES})],
+        parameters=[node_parameters(value["params_file"], value["namespace"], {k: value[k] for k in OVERRIDES})],
         remappings=camera_remappings(value["left_namespace"], value["right_namespace"]),
         output="screen", emulate_tty=True,
     )]

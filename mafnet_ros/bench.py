@@ -17,7 +17,6 @@ configuration) into ``--out``. Never meant to be asserted on: timings depend on 
 from __future__ import annotations
 
 import argparse
-import ctypes
 import json
 import os
 import platform
@@ -29,6 +28,7 @@ import cv2
 import numpy as np
 import torch
 
+from .memory import release_free_heap
 from .metrics import latency_stats
 
 DEFAULT_SIZES = "256x512,384x1248,480x640,720x1280"
@@ -86,14 +86,6 @@ def _status_kb(key: str) -> int | None:
     except OSError:
         pass
     return None
-
-
-def release_free_heap() -> None:
-    """Return malloc's free heap pages to the kernel (glibc ``malloc_trim``; a no-op elsewhere)."""
-    try:
-        ctypes.CDLL(None).malloc_trim(0)
-    except (OSError, AttributeError):
-        pass
 
 
 class PeakMemory:

@@ -7,9 +7,6 @@ backend, and marking invalid pixels with NaN.
 from __future__ import annotations
 
 import copy
-import ctypes
-import os
-import sys
 import threading
 import time
 from importlib import resources
@@ -21,6 +18,7 @@ import torch
 import torch.nn.functional as F
 
 from .checkpoint import load_checkpoint
+from .memory import retain_freed_memory
 from .model import MAFNet
 from .model.layers import fuse_batchnorm
 
@@ -74,46 +72,6 @@ def cpu_has_bf16() -> bool:
     """Whether oneDNN runs bf16 natively on this CPU (AMX or AVX512-BF16); elsewhere bf16 is emulated
     and slower than fp32."""
     return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
-
-
-_M_TRIM_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -4, -8  # glibc <malloc.h>
-_retained: bool | None = None
-
-
-def retain_freed_memory() -> bool:
-    """Make glibc's malloc keep freed memory for reuse instead of returning it to the kernel.
-
-    Why: on the CPU a 384x1248 frame allocates ~0.8 GB of activations, in blocks of up to 92 MB
-    (the aggregation's 384-channel 1/4-resolution tensors, two volumes per image). glibc serves
-    blocks above its mmap threshold (at most 32 MiB) with a fresh ``mmap`` and unmaps them on
-    free, so every frame page-faults all of them in again: measured on the 2-core Xeon,
-    ~200k minor faults per frame and a quarter of the fp32 frame time (median 868 -> 618 ms,
-    eager, 2 threads; 0 faults after). Set with ``mallopt``, once per process:
-    ``M_MMAP_MAX = 0`` (large blocks come from the heap), ``M_TRIM_THRESHOLD = 2 GiB`` (freed heap
-    is kept), ``M_ARENA_MAX = 1`` (every thread allocates from the main heap: a thread's own
-    arena serves blocks above its 64 MiB heap size with mmap whatever the settings, and the
-    node runs the network in a worker thread). The cost: the process keeps its peak heap
-    (RSS does not fall back after a frame, as with PyTorch's CUDA caching allocator), and
-    threads share one malloc lock. Threads that allocated before this call keep their arenas, so
-    call it early (StereoEstimator does, for CPU devices, before the node starts its threads).
-
-    Returns whether the settings are in force: False where the C library is not glibc, or when the
-    environment sets ``MAFNET_RETAIN_FREED_MEMORY=0`` (for a host application that needs its RSS
-    to shrink). ``mafnet train`` leaves malloc alone: its 128x256 crops gain nothing from it
-(the same settings through ``GLIBC_TUNABLES``: 1.29 vs 1.33 it/s, batch 4, bf16).
-    """
-    global _retained
-    if _retained is None:
-        _retained = False
-        if os.environ.get("MAFNET_RETAIN_FREED_MEMORY", "1") != "0" and sys.platform.startswith("linux"):
-            try:
-                libc = ctypes.CDLL(None)
-                libc.gnu_get_libc_version  # noqa: B018 - glibc only (AttributeError on musl, macOS)
-                _retained = all(libc.mallopt(p, v) == 1 for p, v in (
-                    (_M_MMAP_MAX, 0), (_M_TRIM_THRESHOLD, 2**31 - 1), (_M_ARENA_MAX, 1)))
-            except (OSError, AttributeError):
-                _retained = False
-    return _retained
 
 
 def inductor_compiler_problem(device: torch.device) -> str | None:

@@ -107,14 +107,20 @@ def test_launch_file_uses_the_tested_functions():
 
 def test_node_parameters_from_a_params_file(tmp_path):
     f = tmp_path / "p.yaml"
-    f.write_text("/**:\n  ros__parameters: {input_scale: 0.5, queue_size: 3}\n"
-                 "other_node:\n  ros__parameters: {input_scale: 0.1}\n"
-                 "/cam/mafnet_stereo:\n  ros__parameters: {queue_size: 7, device: cpu}\n")
-    assert node_parameters(f) == {"input_scale": 0.5, "queue_size": 7, "device": "cpu"}
+    f.write_text("/cam/mafnet_stereo:\n  ros__parameters: {queue_size: 7, device: cpu}\n"
+                 "/**:\n  ros__parameters: {input_scale: 0.5, queue_size: 3, qos_depth: 9}\n"
+                 "/other/mafnet_stereo:\n  ros__parameters: {input_scale: 0.1}\n"
+                 "other_node:\n  ros__parameters: {input_scale: 0.2}\n"
+                 "mafnet_stereo:\n  ros__parameters: {qos_depth: 2, queue_size: 4}\n")
+    # rcl's order whatever the file's: /** < bare node name (ours) < full name; other nodes skipped
+    assert node_parameters(f, "/cam") == {"input_scale": 0.5, "queue_size": 7, "device": "cpu", "qos_depth": 2}
+    assert node_parameters(f, "other") == {"input_scale": 0.1, "queue_size": 4, "qos_depth": 2}
     # launch arguments win; an empty one means "the file's"
-    assert node_parameters(f, {"device": "", "model_path": "/m.pt"}) == {
-        "input_scale": 0.5, "queue_size": 7, "device": "cpu", "model_path": "/m.pt"}
-    shipped = node_parameters(ROOT / "config" / "mafnet_stereo.yaml")
+    assert node_parameters(f, "cam", {"device": "", "model_path": "/m.pt"})["model_path"] == "/m.pt"
+    assert node_parameters(f, "cam", {"device": ""})["device"] == "cpu"
+    f.write_text("cam:\n  mafnet_stereo:\n    ros__parameters: {queue_size: 8}\n")  # nested namespaces
+    assert node_parameters(f, "/cam") == {"queue_size": 8} and node_parameters(f, "/") == {}
+    shipped = node_parameters(ROOT / "config" / "mafnet_stereo.yaml", "/stereo")
     assert shipped["backend"] == "torch" and len(shipped) > 20
     f.write_text("mafnet_stereo: [1, 2]\n")
     with pytest.raises(ValueError, match="no ros__parameters"):
@@ -124,6 +130,13 @@ def test_node_parameters_from_a_params_file(tmp_path):
         node_parameters(f)
 
 
+def test_camera_remappings():
+    assert camera_remappings("cam_l", "cam_r") == [
+        ("left/image_rect", "cam_l/image_rect"), ("left/image_rect/compressed", "cam_l/image_rect/compressed"),
+        ("left/camera_info", "cam_l/camera_info"), ("right/image_rect", "cam_r/image_rect"),
+        ("right/image_rect/compressed", "cam_r/image_rect/compressed"), ("right/camera_info", "cam_r/camera_info")]
+
+
 def test_node_started_as_the_launch_file_starts_it(random_checkpoint, tmp_path):
     """What launch_ros does with the launch file's Node: the dict of parameters written to a
     params file under ``/**``, the namespace and the camera remappings as ``--ros-args``. The node
@@ -131,7 +144,7 @@ def test_node_started_as_the_launch_file_starts_it(random_checkpoint, tmp_path):
     (warmup_size, seen in /diagnostics)."""
     import yaml
 
-    params = node_parameters(ROOT / "config" / "mafnet_stereo.yaml",
+    params = node_parameters(ROOT / "config" / "mafnet_stereo.yaml", "/t_launch",
                              {"model_path": str(random_checkpoint), "device": "cpu", "warmup_size": "64x128"})
     params["num_threads"] = 1
     f = tmp_path / "launch_params.yaml"
@@ -142,8 +155,9 @@ def test_node_started_as_the_launch_file_starts_it(random_checkpoint, tmp_path):
         args += ["-r", f"{src}:={dst}"]
     proc = start(*args)
     try:
-        # the probe publishes left/..., remapped the same way onto cam_l/..., cam_r/...
-        probe_args = ["--ros-args"] + [a for src, dst in remaps for a in ("-r", f"{src}:={dst}")]
+        # the probe publishes left/... and right/..., remapped by hand onto the camera's topics
+        probe_args = ["--ros-args"] + [a for side, cam in (("left", "cam_l"), ("right", "cam_r"))
+                                       for t in ("image_rect", "camera_info") for a in ("-r", f"{side}/{t}:={cam}/{t}")]
         with _probe_of(proc, "/t_launch", cli_args=probe_args) as probe:
             assert {t for t, _ in probe.get_publisher_names_and_types_by_node("probe", "/t_launch")} >= {
                 "/t_launch/cam_l/image_rect", "/t_launch/cam_r/camera_info"}
@@ -206,3 +220,35 @@ def test_latency_and_memory_under_a_fast_stream(random_checkpoint):
     assert np.median(late) <= 1.5 * inf + 0.05, "outputs wait more than about one inference"
     assert last <= first + inf + 0.05, "latency grows: frames queue up"
     assert rss1 - rss0 < 30.0, f"RSS grew {rss1 - rss0:.1f} MB over {n1 - n0} frames"
+
+
+def _minor_faults(pid: int) -> int:
+    """minflt, the 10th field of /proc/<pid>/stat (after the parenthesised command name)."""
+    return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[7])
+
+
+def test_node_frames_do_not_page_fault(random_checkpoint):
+    """The node process re-executes itself with malloc settings (mafnet_ros.memory) so that its
+    inference thread reuses freed memory: at 384x1248 (blocks of up to 92 MB) a frame page-faults
+    nothing once the first frames have sized the heap. Measured: 0 per frame; ~140k when the
+    settings are applied in-process after rclpy's threads have started."""
+    from mafnet_ros.memory import glibc_malloc
+
+    if glibc_malloc() is None:
+        pytest.skip("not glibc: the node does not re-execute")
+    h, w = 384, 1248
+    proc = start("-p", f"model_path:={random_checkpoint}", "-p", "device:=cpu", "-p", "num_threads:=2",
+                 "-p", "qos_reliability:=reliable", "-r", "__ns:=/t_faults")
+    try:
+        with _probe_of(proc, "/t_faults") as probe:
+            left, right = stereo_pair(h, w)
+            counts = []
+            for i in range(1, 6):
+                probe.send(image_msg(left, stamp_ns=i), image_msg(right, stamp_ns=i), *camera_infos(h=h, w=w, stamp_ns=i))
+                assert probe.wait_for(i, timeout=60.0) is not None, f"no disparity for frame {i}"
+                counts.append(_minor_faults(proc.pid))
+    finally:
+        out, stopped = _interrupt(proc)
+    assert stopped and proc.returncode == 0, out
+    per_frame = (counts[-1] - counts[1]) / (len(counts) - 2)
+    assert per_frame < 5000, f"{per_frame:.0f} minor faults per frame at {h}x{w} (fault counts {counts})"

@@ -15,29 +15,46 @@ NODE_NAME = "mafnet_stereo"
 CAMERA_TOPICS = ("image_rect", "image_rect/compressed", "camera_info")
 
 
-def node_parameters(params_file: str | Path, overrides: dict | None = None) -> dict:
-    """The node's parameters from a ROS 2 params file, then ``overrides`` (empty values skipped).
+def _entries(tree: dict, params_file, prefix: str = ""):
+    """(node name, parameters) of every ``ros__parameters`` entry, nested namespaces joined."""
+    for key, value in tree.items():
+        name = f"{prefix}/{str(key).strip('/')}" if prefix else str(key)
+        if not isinstance(value, dict):
+            raise ValueError(f"params file {params_file}: entry {name!r} has no ros__parameters mapping")
+        if "ros__parameters" in value:
+            if not isinstance(value["ros__parameters"], dict):
+                raise ValueError(f"params file {params_file}: {name!r}: ros__parameters is not a mapping")
+            yield name, value["ros__parameters"]
+        else:
+            yield from _entries(value, params_file, name)
 
-    Why not pass the file to the node: rcl matches a ``mafnet_stereo:`` key only against a node in
-    the root namespace, and the launch file runs the node in the camera's. So every entry meant for
-    this node is taken, in file order (a later entry wins, as rcl applies them): the wildcards
-    ``/**`` and ``**``, and any key whose last name is ``mafnet_stereo`` (``mafnet_stereo``,
-    ``/cam/mafnet_stereo``, ``/**/mafnet_stereo``). Raises ValueError naming the file when it is
-    not a mapping of ``ros__parameters`` entries.
+
+def node_parameters(params_file: str | Path, namespace: str = "", overrides: dict | None = None) -> dict:
+    """The parameters a params file gives the node in ``namespace``, then ``overrides`` (empty
+    values skipped: a launch argument left empty means "the file's").
+
+    As rcl resolves them (``/**`` first, then the node's full name, whatever their order in the
+    file; nested namespaces as in ``cam: {mafnet_stereo: {ros__parameters: ...}}`` count as
+    ``/cam/mafnet_stereo``), with one addition, the reason this function exists: a bare
+    ``mafnet_stereo:`` key, which rcl would match only in the root namespace, applies in any
+    namespace, between the two (the shipped config/mafnet_stereo.yaml uses it). Entries for other
+    nodes, or this node in other namespaces, are skipped. Raises ValueError naming the file when
+    it is not a mapping of ``ros__parameters`` entries.
     """
     try:
-        entries = yaml.safe_load(Path(params_file).read_text()) or {}
+        tree = yaml.safe_load(Path(params_file).read_text()) or {}
     except yaml.YAMLError as e:
         raise ValueError(f"params file {params_file}: not YAML ({e})") from e
-    if not isinstance(entries, dict):
-        raise ValueError(f"params file {params_file}: expected a mapping of node names, got {type(entries).__name__}")
-    params = {}
-    for key, entry in entries.items():
-        if str(key) in ("/**", "**") or str(key).rstrip("/").split("/")[-1] == NODE_NAME:
-            values = (entry or {}).get("ros__parameters", {}) if isinstance(entry, dict) else None
-            if not isinstance(values, dict):
-                raise ValueError(f"params file {params_file}: entry {key!r} has no ros__parameters mapping")
-            params.update(values)
+    if not isinstance(tree, dict):
+        raise ValueError(f"params file {params_file}: expected a mapping of node names, got {type(tree).__name__}")
+    full_name = "/" + "/".join(p for p in (namespace.strip("/"), NODE_NAME) if p)
+    ranked = {0: {}, 1: {}, 2: {}}
+    for name, values in _entries(tree, params_file):
+        rank = (0 if name in ("/**", "**") else 1 if name == NODE_NAME
+                else 2 if "/" + name.strip("/") == full_name else None)
+        if rank is not None:
+            ranked[rank].update(values)
+    params = {**ranked[0], **ranked[1], **ranked[2]}
     params.update({k: v for k, v in (overrides or {}).items() if v not in ("", None)})
     return params
 
