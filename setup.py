@@ -47,7 +47,7 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
-            "mafnet_stereo = mafnet_ros.ros.node:main",
+            "mafnet_stereo = mafnet_ros.ros.entry:main",
             "mafnet = mafnet_ros.cli:main",
         ],
     },

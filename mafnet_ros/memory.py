@@ -16,8 +16,8 @@ and a quarter of the fp32 frame time (median 812 -> 657 ms eager, 742 -> 606 ms 
   (measured in the node process with the settings applied in-process after its imports: 138k
   faults per frame at 384x1248; through ``GLIBC_TUNABLES`` at start: 0).
 
-So the node re-executes itself once with :data:`GLIBC_TUNABLES` (:func:`reexec_with_retained_memory`,
-the first thing its ``main`` does: same PID, ~2 s more start-up), and a CPU ``StereoEstimator``
+So the node program re-executes itself once with :data:`GLIBC_TUNABLES` (:func:`reexec_with_retained_memory`,
+the first thing :mod:`mafnet_ros.ros.entry` does, before the heavy imports: same PID), and a CPU ``StereoEstimator``
 applies the same settings in-process with ``mallopt`` (:func:`retain_freed_memory`), which is
 enough where the network runs in the main thread (``mafnet bench``, ``eval``, ``predict``). The
 cost: the process keeps its peak heap (RSS does not fall back after a frame, as with PyTorch's
@@ -70,13 +70,26 @@ def retain_freed_memory() -> bool:
 
 def reexec_with_retained_memory() -> None:
     """Re-execute this process (``os.execve``, same PID and arguments) with :data:`GLIBC_TUNABLES`
-    added to the environment, unless they are in force already, turned off, or not glibc's.
-    Returns only when it does nothing; call it before anything else has run."""
-    if not _wanted() or glibc_malloc() is None or os.environ.get(_REEXEC_MARK) or GLIBC_TUNABLES in os.environ.get("GLIBC_TUNABLES", ""):
+    in its environment, unless turned off or not glibc's; returns only when it does nothing, or
+    in the re-executed process. Call it before anything else has run.
+
+    Only this process gets the settings: once re-executed, the environment is put back as it was
+    (glibc read the tunables at start), so child processes (torch.compile's workers, say) run
+    with glibc's defaults. Tunables the user had set are kept and win over ours.
+    """
+    if _REEXEC_MARK in os.environ:  # the re-executed process: restore the user's environment
+        before = os.environ.pop(_REEXEC_MARK)
+        if before.startswith("set:"):
+            os.environ["GLIBC_TUNABLES"] = before[4:]
+        else:
+            os.environ.pop("GLIBC_TUNABLES", None)
+        return
+    if not _wanted() or glibc_malloc() is None:
         return
     env = dict(os.environ)
-    env["GLIBC_TUNABLES"] = ":".join(t for t in (env.get("GLIBC_TUNABLES"), GLIBC_TUNABLES) if t)
-    env[_REEXEC_MARK] = "1"  # once: a glibc that ignores the tunables must not loop
+    user = env.get("GLIBC_TUNABLES")
+    env["GLIBC_TUNABLES"] = ":".join(t for t in (GLIBC_TUNABLES, user) if t)  # later entries win
+    env[_REEXEC_MARK] = "unset" if user is None else f"set:{user}"  # also: once, even if glibc ignores them
     sys.stdout.flush()
     sys.stderr.flush()
     os.execve(sys.executable, [sys.executable] + sys.orig_argv[1:], env)

@@ -48,7 +48,8 @@ def big():
     out["mmapped"] = bool(ctypes.c_size_t.from_address(p - ctypes.sizeof(ctypes.c_size_t)).value & 2)
     libc.free(p)
 t = threading.Thread(target=big); t.start(); t.join()
-print(os.environ.get("GLIBC_TUNABLES", "-"), out["mmapped"])
+# the environment is the user's again (children get glibc's defaults)
+print(os.environ.get("GLIBC_TUNABLES", "-") + "|" + os.environ.get("MAFNET_MALLOC_REEXEC", "-"), out["mmapped"])
 """
 
 
@@ -59,7 +60,7 @@ def _run(script: str, retain: bool) -> list[str]:
     env.pop("MAFNET_MALLOC_REEXEC", None)
     res = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
-    return res.stdout.split()
+    return res.stdout.split()[-2:]
 
 
 needs_glibc = pytest.mark.skipif(glibc_malloc() is None, reason="glibc malloc settings only")
@@ -82,7 +83,7 @@ def test_reexec_gives_every_thread_the_main_heap():
     """In-process settings cannot reach threads that reuse an exited thread's arena; the re-exec
     with GLIBC_TUNABLES (what the node's main does) can: a 100 MiB block of a fresh thread comes
     from the heap. Without it (opt-out), glibc mmaps it: the check can tell the two apart."""
-    tunables, mmapped = _run(ARENAS, retain=True)
-    assert "glibc.malloc.arena_max=1" in tunables and mmapped == "False"
-    tunables_off, mmapped_off = _run(ARENAS, retain=False)
-    assert tunables_off == "-" and mmapped_off == "True"
+    env, mmapped = _run(ARENAS, retain=True)
+    assert mmapped == "False" and env == "-|-"
+    env_off, mmapped_off = _run(ARENAS, retain=False)
+    assert mmapped_off == "True" and env_off == "-|-"

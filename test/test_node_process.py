@@ -20,10 +20,10 @@ from ros_helpers import Probe, camera_infos, image_msg, stereo_pair, wait_until
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def start(*ros_args):
+def start(*ros_args, **env_vars):
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""),
-               PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
-    return subprocess.Popen([sys.executable, "-m", "mafnet_ros.ros.node", "--ros-args", *ros_args], cwd=ROOT,
+               PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1", **env_vars)
+    return subprocess.Popen([sys.executable, "-m", "mafnet_ros.ros.entry", "--ros-args", *ros_args], cwd=ROOT,
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
@@ -105,21 +105,56 @@ def test_launch_file_uses_the_tested_functions():
     assert {"namespace", "left_namespace", "right_namespace", "params_file"} <= declared
 
 
-def test_node_parameters_from_a_params_file(tmp_path):
+PARAMS_FILE = """\
+/cam/mafnet_stereo:
+  ros__parameters: {queue_size: 7, device: cpu}
+/**:
+  ros__parameters: {input_scale: 0.5, queue_size: 3, qos_depth: 9}
+/*/mafnet_stereo:
+  ros__parameters: {qos_depth: 4}
+/**/mafnet_stereo:
+  ros__parameters: {backend: onnxruntime}
+/other/mafnet_stereo:
+  ros__parameters: {input_scale: 0.1}
+other_node:
+  ros__parameters: {input_scale: 0.2}
+a:
+  b:
+    mafnet_stereo:
+      ros__parameters: {device: cuda}
+"""
+
+
+def test_node_parameters_resolve_as_rclpy_does(tmp_path):
+    """rclpy itself is the reference: the overrides a node of that name and namespace gets from
+    ``--params-file`` (file order, wildcards, nested namespaces, other nodes skipped)."""
+    from rclpy.context import Context
+    from rclpy.node import Node
+
     f = tmp_path / "p.yaml"
-    f.write_text("/cam/mafnet_stereo:\n  ros__parameters: {queue_size: 7, device: cpu}\n"
-                 "/**:\n  ros__parameters: {input_scale: 0.5, queue_size: 3, qos_depth: 9}\n"
-                 "/other/mafnet_stereo:\n  ros__parameters: {input_scale: 0.1}\n"
-                 "other_node:\n  ros__parameters: {input_scale: 0.2}\n"
-                 "mafnet_stereo:\n  ros__parameters: {qos_depth: 2, queue_size: 4}\n")
-    # rcl's order whatever the file's: /** < bare node name (ours) < full name; other nodes skipped
-    assert node_parameters(f, "/cam") == {"input_scale": 0.5, "queue_size": 7, "device": "cpu", "qos_depth": 2}
-    assert node_parameters(f, "other") == {"input_scale": 0.1, "queue_size": 4, "qos_depth": 2}
+    f.write_text(PARAMS_FILE)
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=0)
+    try:
+        for ns in ("/", "/cam", "/other", "/a/b", "/a/b/c"):
+            node = Node("mafnet_stereo", namespace=ns, context=ctx, cli_args=["--ros-args", "--params-file", str(f)],
+                        start_parameter_services=False, enable_rosout=False)
+            try:
+                expected = {k: p.value for k, p in node._parameter_overrides.items()}
+            finally:
+                node.destroy_node()
+            assert node_parameters(f, ns) == expected, ns
+    finally:
+        rclpy.shutdown(context=ctx)
+    assert node_parameters(f, "/cam")["queue_size"] == 3  # "/**" comes later in the file: it wins
+
+
+def test_node_parameters_bare_key_and_overrides(tmp_path):
+    f = tmp_path / "p.yaml"
+    f.write_text("/**:\n  ros__parameters: {queue_size: 3}\nmafnet_stereo:\n  ros__parameters: {queue_size: 4}\n")
+    assert node_parameters(f, "/cam") == {"queue_size": 4}  # the bare name applies in any namespace
     # launch arguments win; an empty one means "the file's"
-    assert node_parameters(f, "cam", {"device": "", "model_path": "/m.pt"})["model_path"] == "/m.pt"
-    assert node_parameters(f, "cam", {"device": ""})["device"] == "cpu"
-    f.write_text("cam:\n  mafnet_stereo:\n    ros__parameters: {queue_size: 8}\n")  # nested namespaces
-    assert node_parameters(f, "/cam") == {"queue_size": 8} and node_parameters(f, "/") == {}
+    assert node_parameters(f, "cam", {"queue_size": "", "model_path": "/m.pt"}) == {"queue_size": 4, "model_path": "/m.pt"}
     shipped = node_parameters(ROOT / "config" / "mafnet_stereo.yaml", "/stereo")
     assert shipped["backend"] == "torch" and len(shipped) > 20
     f.write_text("mafnet_stereo: [1, 2]\n")
@@ -238,7 +273,7 @@ def test_node_frames_do_not_page_fault(random_checkpoint):
         pytest.skip("not glibc: the node does not re-execute")
     h, w = 384, 1248
     proc = start("-p", f"model_path:={random_checkpoint}", "-p", "device:=cpu", "-p", "num_threads:=2",
-                 "-p", "qos_reliability:=reliable", "-r", "__ns:=/t_faults")
+                 "-p", "qos_reliability:=reliable", "-r", "__ns:=/t_faults", MAFNET_RETAIN_FREED_MEMORY="1")
     try:
         with _probe_of(proc, "/t_faults") as probe:
             left, right = stereo_pair(h, w)

@@ -129,7 +129,7 @@ def live_path(out: Path, bag: Path, checkpoint: str | None, frames: int, fps: fl
     rate = (1.0 / fps) / period
     print(f"   one inference takes {seconds:.2f} s here: playing at rate {rate:.3f} "
           f"(a frame every {period:.2f} s)", flush=True)
-    node_cmd = [py, "-m", "mafnet_ros.ros.node", "--ros-args", "-r", f"__ns:={NAMESPACE}",
+    node_cmd = [py, "-m", "mafnet_ros.ros.entry", "--ros-args", "-r", f"__ns:={NAMESPACE}",
                 "-p", "device:=cpu"]
     if checkpoint:  # else the node's default: the shipped weights (rcl refuses an empty `-p model_path:=`)
         node_cmd += ["-p", f"model_path:={checkpoint}"]

@@ -7,6 +7,7 @@ camera's namespaces. Light on purpose (yaml only): the launch process imports it
 """
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import yaml
@@ -29,17 +30,28 @@ def _entries(tree: dict, params_file, prefix: str = ""):
             yield from _entries(value, params_file, name)
 
 
+def _applies(key: str, full_name: str) -> bool:
+    """Whether a params-file key names this node: rclpy's matching (``/*`` one namespace level,
+    ``/**`` any number, full match on the node's full name), plus the bare node name anywhere."""
+    if key == NODE_NAME:
+        return True
+    pattern = "".join(r"(/\w+)*" if part == "**" else r"(/\w+)" if part == "*" else "/" + re.escape(part)
+                      for part in key.strip("/").split("/"))
+    return re.fullmatch(pattern, full_name) is not None
+
+
 def node_parameters(params_file: str | Path, namespace: str = "", overrides: dict | None = None) -> dict:
     """The parameters a params file gives the node in ``namespace``, then ``overrides`` (empty
     values skipped: a launch argument left empty means "the file's").
 
-    As rcl resolves them (``/**`` first, then the node's full name, whatever their order in the
-    file; nested namespaces as in ``cam: {mafnet_stereo: {ros__parameters: ...}}`` count as
-    ``/cam/mafnet_stereo``), with one addition, the reason this function exists: a bare
-    ``mafnet_stereo:`` key, which rcl would match only in the root namespace, applies in any
-    namespace, between the two (the shipped config/mafnet_stereo.yaml uses it). Entries for other
-    nodes, or this node in other namespaces, are skipped. Raises ValueError naming the file when
-    it is not a mapping of ``ros__parameters`` entries.
+    As rclpy (Jazzy) applies a file: entries in file order, a later match overriding an earlier
+    one; a key matches when it names the node's full name, with ``/*`` for one namespace level and
+    ``/**`` for any number; nested namespaces (``cam: {mafnet_stereo: {ros__parameters: ...}}``)
+    join into ``/cam/mafnet_stereo``. One addition, the reason this function exists: a bare
+    ``mafnet_stereo:`` key, which rcl matches only in the root namespace, applies in any namespace
+    (the shipped config/mafnet_stereo.yaml uses it). ``namespace`` is the node's own (the launch
+    file's ``namespace`` argument; a namespace pushed by an including launch file is not seen).
+    Raises ValueError naming the file when it is not a mapping of ``ros__parameters`` entries.
     """
     try:
         tree = yaml.safe_load(Path(params_file).read_text()) or {}
@@ -48,13 +60,10 @@ def node_parameters(params_file: str | Path, namespace: str = "", overrides: dic
     if not isinstance(tree, dict):
         raise ValueError(f"params file {params_file}: expected a mapping of node names, got {type(tree).__name__}")
     full_name = "/" + "/".join(p for p in (namespace.strip("/"), NODE_NAME) if p)
-    ranked = {0: {}, 1: {}, 2: {}}
-    for name, values in _entries(tree, params_file):
-        rank = (0 if name in ("/**", "**") else 1 if name == NODE_NAME
-                else 2 if "/" + name.strip("/") == full_name else None)
-        if rank is not None:
-            ranked[rank].update(values)
-    params = {**ranked[0], **ranked[1], **ranked[2]}
+    params = {}
+    for key, values in _entries(tree, params_file):
+        if _applies(key, full_name):
+            params.update(values)
     params.update({k: v for k, v in (overrides or {}).items() if v not in ("", None)})
     return params
 

@@ -61,7 +61,6 @@ from stereo_msgs.msg import DisparityImage
 from ..metrics import latency_stats
 from ..inference import (BACKENDS, PRECISIONS, StereoEstimator, default_weights_path, inductor_compiler_problem,
                          resolve_device)
-from ..memory import reexec_with_retained_memory
 from .launch_params import NODE_NAME
 from .pipeline import DEPTH_ENCODINGS, OUTPUT_QOS, InputError, PipelineSettings, StereoPipeline
 from .sync import ApproximateTimeSynchronizer, ExactTimeSynchronizer, header_stamp_ns
@@ -542,8 +541,6 @@ class MafnetStereoNode(Node):
 
 
 def main(args=None) -> int:
-    if args is None:  # started as a program (ros2 run, launch, python -m), not called from one
-        reexec_with_retained_memory()  # CPU frames reuse freed memory (mafnet_ros.memory)
     rclpy.init(args=args)
     node = None
     try:
@@ -562,5 +559,8 @@ def main(args=None) -> int:
     return 0
 
 
-if __name__ == "__main__":
+if __name__ == "__main__":  # the program is mafnet_ros.ros.entry (malloc settings first); this is the same, slower
+    from ..memory import reexec_with_retained_memory
+
+    reexec_with_retained_memory()
     sys.exit(main())
