@@ -14,6 +14,7 @@ import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 
+from mafnet_ros.memory import glibc_malloc
 from mafnet_ros.ros.launch_params import camera_remappings, node_parameters
 from ros_helpers import Probe, camera_infos, image_msg, stereo_pair, wait_until
 
@@ -134,7 +135,7 @@ def test_node_parameters_resolve_as_rclpy_does(tmp_path):
     f = tmp_path / "p.yaml"
     f.write_text(PARAMS_FILE)
     ctx = Context()
-    rclpy.init(context=ctx, domain_id=0)
+    rclpy.init(context=ctx)  # the test run's own ROS_DOMAIN_ID
     try:
         for ns in ("/", "/cam", "/other", "/a/b", "/a/b/c"):
             node = Node("mafnet_stereo", namespace=ns, context=ctx, cli_args=["--ros-args", "--params-file", str(f)],
@@ -262,15 +263,12 @@ def _minor_faults(pid: int) -> int:
     return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[7])
 
 
+@pytest.mark.skipif(glibc_malloc() is None, reason="not glibc: the node does not re-execute")
 def test_node_frames_do_not_page_fault(random_checkpoint):
     """The node process re-executes itself with malloc settings (mafnet_ros.memory) so that its
     inference thread reuses freed memory: at 384x1248 (blocks of up to 92 MB) a frame page-faults
     nothing once the first frames have sized the heap. Measured: 0 per frame; ~140k when the
     settings are applied in-process after rclpy's threads have started."""
-    from mafnet_ros.memory import glibc_malloc
-
-    if glibc_malloc() is None:
-        pytest.skip("not glibc: the node does not re-execute")
     h, w = 384, 1248
     proc = start("-p", f"model_path:={random_checkpoint}", "-p", "device:=cpu", "-p", "num_threads:=2",
                  "-p", "qos_reliability:=reliable", "-r", "__ns:=/t_faults", MAFNET_RETAIN_FREED_MEMORY="1")
