@@ -5,9 +5,10 @@
 Topics resolve under ``namespace``: ``<namespace>/<left_namespace>/image_rect`` etc. in,
 ``<namespace>/disparity``, ``<namespace>/depth/image`` out (as stereo_image_proc's launch file).
 Parameters come from ``params_file`` (default: the installed config/mafnet_stereo.yaml); the
-``model_path``, ``device`` and ``image_transport`` arguments override it only when given. The file
+``model_path``, ``device``, ``image_transport`` and ``warmup_size`` arguments override it only when given. The file
 is read here and passed as values, because rcl matches its ``mafnet_stereo:`` key only against a
-node in the root namespace, and this node runs in the camera's.
+node in the root namespace, and this node runs in the camera's (under any namespace an including
+launch file pushes with ``PushRosNamespace``).
 """
 import os
 
@@ -17,7 +18,7 @@ from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
-from mafnet_ros.ros.launch_params import NODE_NAME, camera_remappings, node_parameters
+from mafnet_ros.ros.launch_params import NODE_NAME, camera_remappings, node_namespace, node_parameters
 
 OVERRIDES = ("model_path", "device", "image_transport", "warmup_size")
 
@@ -25,9 +26,12 @@ OVERRIDES = ("model_path", "device", "image_transport", "warmup_size")
 def _node(context):
     value = {name: LaunchConfiguration(name).perform(context) for name in
              ("namespace", "left_namespace", "right_namespace", "params_file") + OVERRIDES}
+    # launch_ros puts a relative namespace under one an including launch file pushed; the params
+    # file is matched against that full namespace, as rcl matches it
+    namespace = node_namespace(value["namespace"], context.launch_configurations.get("ros_namespace"))
     return [Node(
         package="mafnet_ros", executable=NODE_NAME, name=NODE_NAME, namespace=value["namespace"],
-        parameters=[node_parameters(value["params_file"], value["namespace"], {k: value[k] for k in OVERRIDES})],
+        parameters=[node_parameters(value["params_file"], namespace, {k: value[k] for k in OVERRIDES})],
         remappings=camera_remappings(value["left_namespace"], value["right_namespace"]),
         output="screen", emulate_tty=True,
     )]

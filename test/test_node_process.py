@@ -15,7 +15,7 @@ import rclpy
 from rclpy.executors import SingleThreadedExecutor
 
 from mafnet_ros.memory import glibc_malloc
-from mafnet_ros.ros.launch_params import camera_remappings, node_parameters
+from mafnet_ros.ros.launch_params import camera_remappings, node_namespace, node_parameters
 from ros_helpers import Probe, camera_infos, image_msg, stereo_pair, wait_until
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -97,7 +97,7 @@ def test_launch_file_uses_the_tested_functions():
     tree = ast.parse(src)
     assert "generate_launch_description" in {n.name for n in tree.body if isinstance(n, ast.FunctionDef)}
     called = {n.func.id for n in ast.walk(tree) if isinstance(n, ast.Call) and isinstance(n.func, ast.Name)}
-    assert {"node_parameters", "camera_remappings", "Node"} <= called
+    assert {"node_parameters", "node_namespace", "camera_remappings", "Node"} <= called
     declared = {n.args[0].value for n in ast.walk(tree) if isinstance(n, ast.Call)
                 and getattr(n.func, "id", None) == "DeclareLaunchArgument"}
     overrides = next(ast.literal_eval(n.value) for n in tree.body if isinstance(n, ast.Assign)
@@ -164,6 +164,24 @@ def test_node_parameters_bare_key_and_overrides(tmp_path):
     f.write_text("- a\n")
     with pytest.raises(ValueError, match="mapping of node names"):
         node_parameters(f)
+
+
+def test_node_namespace_under_a_pushed_namespace(tmp_path):
+    """As launch_ros forms a Node's namespace (prefix_namespace, then make_namespace_absolute):
+    a relative one goes under the namespace an including launch file pushed, an absolute one stays;
+    the params file is then matched against the full name."""
+    assert node_namespace("stereo") == "/stereo"
+    assert node_namespace("stereo", "/robot1") == "/robot1/stereo"
+    assert node_namespace("stereo/", "/robot1/") == "/robot1/stereo"
+    assert node_namespace("front/stereo", "robot1") == "/robot1/front/stereo"
+    assert node_namespace("/stereo", "/robot1") == "/stereo"
+    assert node_namespace("", "/robot1") == "/robot1"
+    assert node_namespace("", None) == node_namespace("/") == "/"
+    f = tmp_path / "p.yaml"
+    f.write_text("/robot1/stereo/mafnet_stereo:\n  ros__parameters: {queue_size: 5}\n"
+                 "/stereo/mafnet_stereo:\n  ros__parameters: {queue_size: 6}\n")
+    assert node_parameters(f, node_namespace("stereo", "/robot1")) == {"queue_size": 5}
+    assert node_parameters(f, node_namespace("stereo")) == {"queue_size": 6}
 
 
 def test_camera_remappings():

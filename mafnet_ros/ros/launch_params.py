@@ -2,7 +2,8 @@
 
 The launch file needs ``launch_ros``, which this project's test machines lack; keeping its logic
 here lets the tests run exactly what it runs: :func:`node_parameters` reads the params file and
-applies the launch arguments, :func:`camera_remappings` points the node's camera topics at the
+applies the launch arguments for the node's namespace as :func:`node_namespace` forms it,
+:func:`camera_remappings` points the node's camera topics at the
 camera's namespaces. Light on purpose (yaml only): the launch process imports it.
 """
 from __future__ import annotations
@@ -49,8 +50,8 @@ def node_parameters(params_file: str | Path, namespace: str = "", overrides: dic
     ``/**`` for any number; nested namespaces (``cam: {mafnet_stereo: {ros__parameters: ...}}``)
     join into ``/cam/mafnet_stereo``. One addition, the reason this function exists: a bare
     ``mafnet_stereo:`` key, which rcl matches only in the root namespace, applies in any namespace
-    (the shipped config/mafnet_stereo.yaml uses it). ``namespace`` is the node's own (the launch
-    file's ``namespace`` argument; a namespace pushed by an including launch file is not seen).
+    (the shipped config/mafnet_stereo.yaml uses it). ``namespace`` is the node's full namespace
+    (:func:`node_namespace`).
     Raises ValueError naming the file when it is not a mapping of ``ros__parameters`` entries.
     """
     try:
@@ -66,6 +67,17 @@ def node_parameters(params_file: str | Path, namespace: str = "", overrides: dic
             params.update(values)
     params.update({k: v for k, v in (overrides or {}).items() if v not in ("", None)})
     return params
+
+
+def node_namespace(namespace: str | None, pushed: str | None = None) -> str:
+    """The node's full namespace as launch_ros forms it: a relative ``namespace`` (the launch
+    file's argument) goes under ``pushed``, the namespace an including launch file pushed
+    (``PushRosNamespace``, launch configuration ``ros_namespace``); an absolute one stays as it is.
+    Always absolute, without a trailing slash except for the root ``/``."""
+    ns = (namespace or "").strip()
+    if pushed and not ns.startswith("/"):
+        ns = f"{pushed.rstrip('/')}/{ns}" if ns else pushed
+    return "/" + "/".join(part for part in ns.split("/") if part)
 
 
 def camera_remappings(left_namespace: str = "left", right_namespace: str = "right") -> list[tuple[str, str]]:
