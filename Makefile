@@ -12,6 +12,10 @@ export AMENT_PREFIX_PATH := $(CURDIR)/$(VENV)
 export PYTHONUNBUFFERED := 1
 
 DEMO_OUT ?= out/demo
+# Extra pip arguments for torch. Empty here: this machine's pip finds the CPU build locally. Elsewhere
+# PyPI serves the multi-GB CUDA build; TORCH_PIP_ARGS="--index-url https://download.pytorch.org/whl/cpu"
+# takes the CPU one.
+TORCH_PIP_ARGS ?=
 
 .PHONY: demo test venv clean
 
@@ -22,7 +26,7 @@ venv: $(STAMP)
 $(STAMP): setup.py
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --upgrade pip setuptools wheel
-	$(PY) -m pip install torch==2.13.0
+	$(PY) -m pip install $(TORCH_PIP_ARGS) torch==2.13.0
 	$(PY) -m pip install "ros-jazzy-rclpy[fastrtps]" ros-jazzy-common-interfaces
 	$(PY) -m pip install -e ".[test]"
 	touch $(STAMP)

@@ -33,8 +33,8 @@ _TIME = ("Time (ms)", "ms")
 class Benchmark:
     """What one dataset is scored on: table columns (header, metric key), GT range, default split.
 
-    Default splits: Scene Flow TEST; KITTI "val" (every 5th training pair, the one the KITTI
-    fine-tuning never sees); Middlebury and ETH3D "all" (their training scenes, the only ones with GT).
+    Default splits: Scene Flow TEST; KITTI "val" (every 5th training pair, the one the
+    ``kitti-finetune`` preset holds out; a checkpoint trained on it gets a warning); Middlebury and ETH3D "all" (their training scenes, the only ones with GT).
     """
 
     columns: tuple
@@ -116,6 +116,25 @@ def load_dataset(args: argparse.Namespace):
     except (FileNotFoundError, ValueError) as exc:
         source = "generate it" if root is None else f"read it from {root}"
         raise EvalError(f"{name}: cannot {source}: {exc}") from exc
+
+
+def training_overlap(metadata: dict, dataset: str, split: str) -> str | None:
+    """A warning when the checkpoint was trained on the pairs being scored, else None.
+
+    From its metadata (``training_data``, ``train_split``, written by ``mafnet train``): the same
+    split, or "all" on either side (it holds train and val); Middlebury and ETH3D have one set of
+    scenes for every split. Test splits never overlap (no GT, never trained on).
+    """
+    trained = metadata.get("training_data") or []
+    if isinstance(trained, str):
+        trained = [trained]
+    train_split = metadata.get("train_split", "train")
+    if dataset not in trained or "test" in (split, train_split):
+        return None
+    if dataset in ("middlebury", "eth3d") or split == train_split or "all" in (split, train_split):
+        return (f"the checkpoint was trained on {dataset} split {train_split!r}, which contains the scored split "
+                f"{split!r}: these numbers are on training pairs")
+    return None
 
 
 def load_methods(args: argparse.Namespace) -> list:
@@ -227,8 +246,9 @@ def describe(result: dict) -> str:
            else "per image, then averaged over images")
     rng = f", 0 < gt < {result['max_disparity']:g}" if result["max_disparity"] else ""
     h, w = result["image_size"]
-    return (f"{result['dataset']}: {result['images']} pairs ({w}x{h}), errors {how}{rng}; holes filled as the "
+    text = (f"{result['dataset']}: {result['images']} pairs ({w}x{h}), errors {how}{rng}; holes filled as the "
             f"KITTI devkit does; percentages in %, EPE in px; time per frame after one warm-up.")
+    return text + (f"\nWARNING: {result['warning']}." if result.get("warning") else "")
 
 
 def _json_safe(obj):
@@ -263,7 +283,12 @@ def main(argv: list[str] | None = None) -> int:
     from .checkpoint import git_sha
 
     est = methods[0][1]
-    result.update({"root": args.root, "split": args.split or BENCHMARKS[args.dataset].split,
+    split = args.split or BENCHMARKS[args.dataset].split
+    warning = training_overlap(est.metadata, args.dataset, split)
+    if warning:
+        print(f"mafnet eval: warning: {warning}", file=sys.stderr)
+        result["warning"] = warning
+    result.update({"root": args.root, "split": split,
                    "checkpoint": est.metadata.get("path"), "device": str(est.device), "git_sha": git_sha()})
     write_results(out, result)
     print(describe(result))

@@ -249,6 +249,14 @@ class StereoEstimator:
         """The execution providers the onnxruntime session uses ([] for the torch backend)."""
         return self._ort.session.get_providers() if self._ort is not None else []
 
+    def cpu_threads(self) -> int:
+        """The intra-op CPU threads this estimator computes with when called from this thread:
+        torch's count is per thread once a thread has set it (the node's worker sets its own);
+        onnxruntime's is fixed in its session (0 = onnxruntime's default)."""
+        if self._ort is not None:
+            return int(self._ort.session.get_session_options().intra_op_num_threads)
+        return torch.get_num_threads()
+
     def warmup(self, height: int = 384, width: int = 1248, runs: int = 2) -> float:
         """Run ``runs`` predictions on a blank height x width pair (allocations, cuDNN algorithm
         choice, onnxruntime's shape plans) so the first real frame is not slow; returns seconds."""
@@ -258,11 +266,18 @@ class StereoEstimator:
             self.predict_with_confidence(blank, blank)
         return time.perf_counter() - t0
 
+    _threads_before: int | None = None  # torch's count before the first set_num_threads(n > 0)
+
     @staticmethod
     def set_num_threads(n: int) -> None:
-        """Intra-op CPU threads for torch (0 = library default, left unchanged)."""
+        """Intra-op CPU threads for torch (process-wide); 0 = the library default, i.e. the count
+        torch had before the first change (so a live 4 -> 0 in the node gives it back)."""
         if n and n > 0:
+            if StereoEstimator._threads_before is None:
+                StereoEstimator._threads_before = torch.get_num_threads()
             torch.set_num_threads(int(n))
+        elif StereoEstimator._threads_before is not None:
+            torch.set_num_threads(StereoEstimator._threads_before)
 
     @property
     def saturation_threshold(self) -> float:

@@ -3,7 +3,8 @@
 Recipe: AdamW, one-cycle learning rate with warm-up (max lr 8e-4), Eq. (3) loss with
 lambda_0 = 0.3, lambda_1 = 1.0, random 256x512 crops, gradient clipping. Presets:
 ``sceneflow`` (200k steps, batch 16), ``kitti-finetune`` (50k steps on KITTI 2012 + 2015 from a
-checkpoint) and ``synthetic-cpu`` (the shipped weights: the synthetic generator on a CPU).
+checkpoint; on the "train" split, which holds out every 5th pair for ``mafnet eval``: add
+``--train-split all`` to train on every pair as the paper does for a benchmark submission) and ``synthetic-cpu`` (the shipped weights: the synthetic generator on a CPU).
 
 The configuration is data: defaults < preset < ``--config`` YAML file < command-line flags. The
 resolved configuration and the git SHA are written next to the checkpoints.
@@ -50,7 +51,7 @@ class TrainConfig:
     datasets: list = field(default_factory=lambda: ["synthetic-mixed"])
     dataset_weights: list = field(default_factory=list)
     root: str = ""
-    train_split: str = "train"  # "all" for the KITTI fine-tuning (every training pair, no held-out val)
+    train_split: str = "train"  # "all": every training pair, no held-out val (a benchmark submission)
     steps: int = 200_000
     batch_size: int = 16
     crop: list = field(default_factory=lambda: [256, 512])
@@ -80,7 +81,7 @@ class TrainConfig:
 
 PRESETS = {
     "sceneflow": dict(datasets=["sceneflow"], steps=200_000, batch_size=16, crop=[256, 512]),
-    "kitti-finetune": dict(datasets=["kitti2012", "kitti2015"], train_split="all", steps=50_000, batch_size=16,
+    "kitti-finetune": dict(datasets=["kitti2012", "kitti2015"], steps=50_000, batch_size=16,
                            crop=[256, 512], lr=4e-4),
     # The shipped weights' recipe on 2 CPU cores. lr 4e-4: batch 4 instead of the paper's 16 (lr scaled
     # by sqrt(4/16)); at 8e-4 the softmax regression saturated early on this data.
@@ -321,7 +322,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
     losses = []
 
     def save(path: Path) -> None:
-        meta = {"training_data": cfg.datasets, "steps": step, "variant": cfg.variant, "git_sha": code_sha,
+        meta = {"training_data": cfg.datasets, "train_split": cfg.train_split, "steps": step, "variant": cfg.variant, "git_sha": code_sha,
                 "wall_time_s": summary.get("wall_time_s", 0.0)}
         save_checkpoint(model, path, metadata=meta, optimizer=opt.state_dict(), scheduler=sched.state_dict(),
                         step=step, rng=rng_state(), train_config=dataclasses.asdict(cfg))

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from mafnet_ros.baselines import SGBMBaseline
-from mafnet_ros.evaluate import evaluate, format_table, main
+from mafnet_ros.checkpoint import load_checkpoint, save_checkpoint
+from mafnet_ros.evaluate import evaluate, format_table, main, training_overlap
 from mafnet_ros.inference import StereoEstimator
 from mafnet_ros.metrics import aggregate, disparity_metrics
 
@@ -88,8 +89,36 @@ def test_cli_on_kitti2015_fixture(tmp_path, samples, random_checkpoint):
         assert summary[key] == pytest.approx(ref[key])
     md = (out / "results.md").read_text()
     assert "| Method | D1-bg | D1-fg | D1-all | D1-bg noc | D1-fg noc | D1-all noc | Density (%) | Time (ms) |" in md
-    assert "pooled over all pixels" in md
+    assert "pooled over all pixels" in md and "WARNING" not in md and "warning" not in result
     assert (out / "preview.png").is_file()
+
+    # a checkpoint fine-tuned on every KITTI 2015 pair: scoring its pairs says so, in the files too
+    model, meta = load_checkpoint(random_checkpoint)
+    tuned = tmp_path / "tuned.pt"
+    save_checkpoint(model, tuned, metadata={**meta, "training_data": ["kitti2012", "kitti2015"], "train_split": "all"})
+    rc = main(["--dataset", "kitti2015", "--root", str(root), "--checkpoint", str(tuned), "--baselines", "bm",
+               "--out", str(out), "--device", "cpu"])
+    assert rc == 0
+    result = json.loads((out / "results.json").read_text())
+    assert result["split"] == "val" and "training pairs" in result["warning"]
+    assert "WARNING: the checkpoint was trained on kitti2015 split 'all'" in (out / "results.md").read_text()
+
+
+def test_training_overlap():
+    """Which (trained split, scored split) pairs share images (readers' splits: all = train + val)."""
+    def meta(split, data=("kitti2015",)):
+        return {"training_data": list(data), "train_split": split}
+
+    assert training_overlap(meta("train"), "kitti2015", "val") is None  # the kitti-finetune preset
+    assert training_overlap(meta("all"), "kitti2015", "val")
+    assert training_overlap(meta("train"), "kitti2015", "all")
+    assert training_overlap(meta("train"), "kitti2015", "train")
+    assert training_overlap(meta("all"), "kitti2012", "val") is None  # another dataset
+    assert training_overlap(meta("all"), "kitti2015", "test") is None
+    assert training_overlap(meta("train", ["middlebury"]), "middlebury", "all")
+    assert training_overlap(meta("train", ["sceneflow"]), "sceneflow", "test") is None
+    assert training_overlap({"training_data": "synthetic-mixed"}, "synthetic-photo", "val") is None  # the shipped weights
+    assert training_overlap({}, "kitti2015", "val") is None
 
 
 def test_middlebury_is_a_weighted_per_image_mean(samples):

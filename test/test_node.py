@@ -528,6 +528,23 @@ def test_num_threads_live_with_onnxruntime(ros, random_checkpoint, tmp_path, mon
         assert params.get("num_threads") == [2]
 
 
+def test_num_threads_live_with_torch_and_back_to_default(ros, random_checkpoint, monkeypatch, keep_torch_threads):
+    """With torch, num_threads sets the inference worker's thread count on the next frame (torch's
+    count is per thread: /diagnostics reports the worker's); 0 gives back the count torch had
+    before the node changed it (its default), not the last one set."""
+    monkeypatch.setattr(StereoEstimator, "_threads_before", None)
+    default = torch.get_num_threads()
+    left, right = stereo_pair(seed=13)
+    with running("/t_threads", random_checkpoint) as (node, probe):
+        params = Params(probe, "/t_threads/mafnet_stereo")
+        for stamp, n, want in ((610, 3, 3), (611, 0, default), (612, 2, 2), (613, 0, default)):
+            assert params.set("num_threads", n).successful
+            probe.send(*frame(left, right, stamp * S))
+            assert probe.wait_for(stamp * S, timeout=30.0) is not None
+            assert wait_until(lambda: (probe.latest_diagnostics() or {}).get("cpu threads") == str(want),
+                              timeout=10.0), (n, probe.latest_diagnostics())
+
+
 def test_unmatched_left_images_count_as_dropped(ros, random_checkpoint):
     """Left images (with camera_infos) whose right image never comes are discarded by the
     synchroniser once a newer set completes: /diagnostics counts them, on their own and in the total."""

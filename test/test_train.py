@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from mafnet_ros.checkpoint import read_checkpoint
 from mafnet_ros.inference import cpu_has_bf16
 from mafnet_ros.train import PRESETS, StepSampler, TrainConfig, build_parser, resolve_config, train
 
@@ -32,6 +33,10 @@ def test_config_layers_and_presets(tmp_path):
     cfg = resolve_config(args)
     assert cfg.steps == 5 and cfg.lr == 1e-4 and cfg.batch_size == PRESETS["sceneflow"]["batch_size"]
     assert PRESETS["sceneflow"]["steps"] == 200_000 and PRESETS["kitti-finetune"]["steps"] == 50_000
+    # KITTI fine-tuning holds out the pairs `mafnet eval` scores by default; "all" on request
+    kitti = resolve_config(build_parser().parse_args(["--preset", "kitti-finetune"]))
+    assert kitti.train_split == "train" and kitti.datasets == ["kitti2012", "kitti2015"]
+    assert resolve_config(build_parser().parse_args(["--preset", "kitti-finetune", "--train-split", "all"])).train_split == "all"
 
 
 @pytest.mark.parametrize("cpu_bf16", [False, pytest.param(True, marks=pytest.mark.skipif(
@@ -42,6 +47,8 @@ def test_short_training_run_lowers_the_loss(tmp_path, cpu_bf16):
     summary = train(cfg, progress=False)
     losses = np.array(summary["losses"])
     assert summary["step"] == 40
+    meta = read_checkpoint(tmp_path / "run" / "last.pt")["metadata"]
+    assert meta["train_split"] == "train" and meta["training_data"] == cfg.datasets
     assert losses[-10:].mean() < 0.8 * losses[:5].mean(), (losses[:5], losses[-10:])
     assert (tmp_path / "run" / "last.pt").is_file() and (tmp_path / "run" / "config.yaml").is_file()
 

@@ -1,4 +1,4 @@
-"""Adaptive Aggregation of High- and Low-Frequency volumes, AAHF (Sec. 2.3, Eqs. (15)-(20))."""
+"""Adaptive Aggregation of High- and Low-Frequency volumes, AAHF (Sec. 2.3, Eqs. (15)-(21))."""
 from __future__ import annotations
 
 import math
@@ -24,9 +24,9 @@ def adaptive_pool_matrix(n: int, k: int, ref: torch.Tensor) -> torch.Tensor:
 class AAHF(nn.Module):
     """Linformer attention over the N = H/4 x W/4 tokens of CV_all = [CV_high, CV_low].
 
-    X = Reshape(CV_all), B x N x 2(D/4) (Eqs. (15)-(16)); Q, K, V = X W_q, X W_k, X W_v of width d;
-    K' = E K, V' = F V with k << N tokens (Eq. (18)); LinAtt = Softmax(Q K'^T / sqrt(d)) V'
-    (Eq. (19)); a linear projection maps back to D/4 channels (Eq. (20)).
+    X = Reshape(CV_all), B x N x 2(D/4) (Eqs. (16)-(17)); Q, K, V = X W_q, X W_k, X W_v of width d
+    (Eq. (18)); K' = E K, V' = F V with k << N tokens (Eq. (19)); LinAtt = Softmax(Q K'^T / sqrt(d)) V'
+    (Eq. (20)); a linear projection maps back to D/4 channels, C_AAHF (Eq. (21)).
 
     Choices where the paper is silent, and why:
     - E and F. Linformer's learned k x N matrices fix N, i.e. the resolution; we train on
@@ -56,12 +56,12 @@ class AAHF(nn.Module):
         p_h = adaptive_pool_matrix(h, self.tokens[0], x)
         p_w = adaptive_pool_matrix(w, self.tokens[1], x)
 
-        def low_rank(t: torch.Tensor) -> torch.Tensor:  # Eq. (18): E t, B x k x d
+        def low_rank(t: torch.Tensor) -> torch.Tensor:  # Eq. (19): E t, B x k x d
             grid = t.transpose(1, 2).reshape(b, -1, h, w)
             pooled = torch.matmul(torch.matmul(p_h, grid), p_w.t())
             return pooled.flatten(2).transpose(1, 2)
 
         attn = torch.softmax(torch.matmul(q, low_rank(k).transpose(1, 2)) * self.scale, -1)  # B x N x k
-        lin_att = torch.matmul(attn, low_rank(v))  # Eq. (19): B x N x d
-        out = self.proj(torch.cat([x, lin_att], -1))  # Eq. (20)
+        lin_att = torch.matmul(attn, low_rank(v))  # Eq. (20): B x N x d
+        out = self.proj(torch.cat([x, lin_att], -1))  # Eq. (21)
         return out.transpose(1, 2).reshape(b, -1, h, w)

@@ -1,4 +1,4 @@
-"""Adaptive Frequency-Domain Filtering Attention, AFFA (Sec. 2.2, Eqs. (4)-(13))."""
+"""Adaptive Frequency-Domain Filtering Attention, AFFA (Sec. 2.2, Eqs. (4)-(14))."""
 from __future__ import annotations
 
 import math
@@ -66,7 +66,7 @@ class AFFA(nn.Module):
        learnable, gamma = softplus(.) > 0 learnable.
     3. Eqs. (9)-(12): G = softmax(Conv1x1([X_low, X_high])), X_f = G_low X_low + G_high X_high.
     4. Eq. (13): A_high = sigmoid(Conv(X_f)), one channel (a spatial map applied to every cost
-       channel, Eq. (14)); A_low = 1 - A_high.
+       channel, Eq. (15)); A_low = 1 - A_high (Eq. (14)).
 
     ``exportable=True`` swaps torch.fft for :func:`dft_band_filter` (same values), because
     neither ONNX exporter yields an FFT that onnxruntime runs at dynamic sizes.

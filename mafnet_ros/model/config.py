@@ -48,7 +48,7 @@ class MAFNetConfig:
     affa_tau_low: float = 0.25
     affa_tau_high: float = 0.25
     affa_gamma: float = 0.05
-    # AAHF: attention width d and the k = k_h x k_w low-rank tokens of Eq. (18).
+    # AAHF: attention width d and the k = k_h x k_w low-rank tokens of Eq. (19).
     aahf_dim: int = 16
     aahf_tokens: tuple = (8, 16)
     preprocess: Preprocess = field(default_factory=Preprocess)

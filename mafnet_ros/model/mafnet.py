@@ -25,6 +25,14 @@ class MAFNet(nn.Module):
     Variants (Table I): baseline aggregates C once; affa aggregates CV_high and CV_low with the
     shared aggregation and fuses them as A_high * agg(CV_high) + A_low * agg(CV_low); mafnet fuses
     them with AAHF.
+
+    Choice where the paper is silent: where the 2D aggregation sits. Sec. 2 says AFFA builds
+    CV_high and CV_low (Eq. (15)) and AAHF then gives the aggregated volume, without placing the
+    aggregation (the hourglass of 2D convolutions the baseline of Table I has). We aggregate
+    CV_high and CV_low with that shared aggregation first and fuse the two aggregated volumes
+    with AAHF, because Sec. 2.3 gives AAHF's inputs D channels (B x D x H x W), which the
+    aggregated volumes have and the raw group-wise volumes (N_g x D/4 channels) do not, and
+    because without it the mafnet variant would lose the aggregation the other two variants have.
     """
 
     def __init__(self, config: MAFNetConfig | None = None):
@@ -73,7 +81,7 @@ class MAFNet(nn.Module):
         else:
             a_high = self.affa(feats_l)
             a_low = 1 - a_high
-            # Eq. (14), both volumes through the shared aggregation as one batch.
+            # Eq. (15), both volumes through the shared aggregation as one batch.
             volumes = torch.cat([a_high * cost, a_low * cost], 0)  # [CV_high; CV_low], one batch
             agg = self.aggregation(volumes, feats_l)
             cv_high, cv_low = agg[:b], agg[b:]

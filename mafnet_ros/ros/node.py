@@ -252,6 +252,7 @@ class MafnetStereoNode(Node):
         self._pipeline = StereoPipeline(est, self._pipeline_settings(values))
         self._estimator_settings = self._est_settings(values)
         self._threads_applied = values["num_threads"]
+        self._cpu_threads = None  # what the inference worker computes with, once it has run
         self._sync = self._make_sync(values)
         self._sync_dropped_before = 0  # drops of synchronisers replaced by a live sync change
 
@@ -435,6 +436,7 @@ class MafnetStereoNode(Node):
         if s["num_threads"] != self._threads_applied:
             est.set_num_threads(s["num_threads"])
             self._threads_applied = s["num_threads"]
+        self._cpu_threads = est.cpu_threads()  # in the worker: torch's count is per thread
 
     def _work(self) -> None:
         while True:
@@ -520,6 +522,7 @@ class MafnetStereoNode(Node):
             "frames dropped (unsynchronised)": sync_dropped, "frames processed": self.processed,
             "saturated pixels": "n/a (the estimator does not report it)" if p["saturated"] is None else p["saturated"],
             "device": str(est.device), "backend": est.backend,
+            "cpu threads": "n/a (no frame yet)" if self._cpu_threads is None else self._cpu_threads,
             "model": str(est.metadata.get("path", "")), "last_model_error": self._last_model_error or "none",
             "subscribed": bool(self._subs),
             "warm-up": self._warmup_status,
