@@ -324,13 +324,17 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
     def save(path: Path) -> None:
         meta = {"training_data": cfg.datasets, "train_split": cfg.train_split, "steps": step, "variant": cfg.variant, "git_sha": code_sha,
                 "wall_time_s": summary.get("wall_time_s", 0.0)}
+        if last_validation:
+            meta["validation"] = last_validation  # the latest val.jsonl line (its own "step")
         save_checkpoint(model, path, metadata=meta, optimizer=opt.state_dict(), scheduler=sched.state_dict(),
                         step=step, rng=rng_state(), train_config=dataclasses.asdict(cfg))
 
     start_wall = time.time()
-    prev_wall = 0.0
+    prev_wall, last_validation = 0.0, {}
     if last.is_file():
-        prev_wall = float(read_checkpoint(last).get("metadata", {}).get("wall_time_s", 0.0))
+        prev_meta = read_checkpoint(last).get("metadata", {})
+        prev_wall = float(prev_meta.get("wall_time_s", 0.0))
+        last_validation = dict(prev_meta.get("validation", {}))
     for batch in loader:
         left = batch["left"].to(device, non_blocking=True).contiguous(memory_format=torch.channels_last)
         right = batch["right"].to(device, non_blocking=True).contiguous(memory_format=torch.channels_last)
@@ -373,13 +377,11 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
                     writer.add_scalar("train/lr", sched.get_last_lr()[0], step)
                     writer.add_scalar("train/grad_norm", float(grad_norm), step)
                     writer.add_scalar("train/steps_per_s", speed, step)
-            if step % cfg.ckpt_every == 0 or step == end:
-                save(last)
-            if cfg.keep_every and step % cfg.keep_every == 0:
-                save(out / f"step_{step:07d}.pt")
+            # validation first: the checkpoint of this step carries its numbers
             if cfg.val_every and (step % cfg.val_every == 0 or step == cfg.steps):
                 res = validate(model, val_sets, cfg.max_disparity)
                 line = {"step": step, **{f"{k}/{m}": v for k, r in res.items() for m, v in r.items()}}
+                last_validation = line
                 with open(out / "val.jsonl", "a") as fh:
                     fh.write(json.dumps(line) + "\n")
                 if writer:
@@ -391,6 +393,10 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
                     bar.write(msg)
                 else:
                     print(msg, flush=True)
+            if step % cfg.ckpt_every == 0 or step == end:
+                save(last)
+            if cfg.keep_every and step % cfg.keep_every == 0:
+                save(out / f"step_{step:07d}.pt")
     if bar is not None:
         bar.close()
     if writer:

@@ -55,15 +55,20 @@ def test_short_training_run_lowers_the_loss(tmp_path, cpu_bf16):
 
 def test_resume_gives_the_same_state_as_an_uninterrupted_run(tmp_path):
     torch.set_num_threads(1)
-    full = train(TrainConfig(out=str(tmp_path / "a"), steps=4, **TINY), progress=False)
-    train(TrainConfig(out=str(tmp_path / "b"), steps=4, **TINY), progress=False, stop_after=2)
+    cfg = {**TINY, "val_every": 2, "val_samples": 1, "val_size": [64, 128]}  # validation in the loop too
+    full = train(TrainConfig(out=str(tmp_path / "a"), steps=4, **cfg), progress=False)
+    train(TrainConfig(out=str(tmp_path / "b"), steps=4, **cfg), progress=False, stop_after=2)
     # "interrupted" after step 2: resume the same run directory up to step 4
-    resumed = train(TrainConfig(out=str(tmp_path / "b"), steps=4, **TINY), progress=False)
+    resumed = train(TrainConfig(out=str(tmp_path / "b"), steps=4, **cfg), progress=False)
     assert resumed["losses"] == full["losses"][2:]
     a = torch.load(tmp_path / "a" / "last.pt", weights_only=True)
     b = torch.load(tmp_path / "b" / "last.pt", weights_only=True)
     for k in a["state_dict"]:
         assert torch.equal(a["state_dict"][k], b["state_dict"][k]), k
+    # each checkpoint carries the validation of its own step; the resumed run validated each step once
+    vals = [[json.loads(l) for l in (tmp_path / r / "val.jsonl").read_text().splitlines()] for r in "ab"]
+    assert [v["step"] for v in vals[1]] == [2, 4] and vals[0] == vals[1]
+    assert a["metadata"]["validation"] == b["metadata"]["validation"] == vals[0][-1]
 
 
 def run_cli(args, env_extra=None, nproc=None):
