@@ -33,5 +33,5 @@ import os
 from mafnet_ros.checkpoint import load_checkpoint, save_checkpoint
 model, meta = load_checkpoint("/tmp/stage_gpu/last.pt")
 save_checkpoint(model, os.path.join(os.environ.get("OUT", "/tmp/out"), "stage_gpu.pt"), half=True, metadata=meta)
-print("saved stage_gpu.pt at step", meta.get("step"))
+print("saved stage_gpu.pt at step", meta.get("steps"))
 PY
