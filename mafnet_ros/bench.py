@@ -9,7 +9,7 @@ device in the same run (``torch.mm`` of 2048 x 2048, best of several), which is 
 the hardware's limit" means here. The reference baselines of DESIGN.md (``mafnet_ros.baselines``)
 run on the same images in the same run. The node's own cost is ``StereoPipeline.process`` on
 sensor_msgs/Image messages (decode, estimator pre/post-processing, output messages) minus the
-network's time in the same frame.
+network's time in the same frame (``mafnet_ros.ros.overhead``, the ROS layer, imported only for it).
 
 Writes ``bench.json``, ``bench.txt`` (the table) and ``bench.png`` (latency against resolution per
 configuration) into ``--out``. Never meant to be asserted on: timings depend on the machine's load.
@@ -236,42 +236,6 @@ def precisions_for(device: torch.device, backend: str, spec: str) -> list[str]:
 # The node's own cost
 # ------------------------------------------------------------------------------------------------
 
-def node_overhead(est, left: np.ndarray, right: np.ndarray, runs: int, warmup: int, max_seconds: float) -> dict:
-    """``StereoPipeline.process`` on rgb8 Image messages with camera_info (depth on), minus the network.
-
-    Covers what the node does per frame besides the network: Image -> numpy, the estimator's
-    padding, NaN marking and copies, depth, DisparityImage/depth Image filling. Not covered: rclpy
-    serialisation, DDS transport and the sync queue hand-off.
-    """
-    from .ros.bag import message_class
-    from .ros.conversions import numpy_to_image
-    from .ros.pipeline import PipelineSettings, StereoPipeline
-
-    h, w = left.shape[:2]
-    CameraInfo = message_class("sensor_msgs/msg/CameraInfo")
-    f, cx, cy, baseline = 0.8 * w, w / 2.0, h / 2.0, 0.12
-
-    def info(tx: float):
-        return CameraInfo(width=w, height=h, k=[f, 0.0, cx, 0.0, f, cy, 0.0, 0.0, 1.0],
-                          p=[f, 0.0, cx, tx, 0.0, f, cy, 0.0, 0.0, 0.0, 1.0, 0.0])
-
-    linfo, rinfo = info(0.0), info(-f * baseline)
-    lmsg, rmsg = numpy_to_image(left, "rgb8"), numpy_to_image(right, "rgb8")
-    pipeline = StereoPipeline(est, PipelineSettings(publish_depth=True))
-
-    def frame():
-        r = pipeline.process(lmsg, rmsg, linfo, rinfo)
-        return r.total_s, est.last_network_s
-
-    samples = timed_runs(frame, runs, warmup, max_seconds)
-    total = latency_stats(s[0] for s in samples)
-    network = latency_stats(s[1] for s in samples)
-    overhead = latency_stats(s[0] - s[1] for s in samples)
-    return {"pipeline_median_ms": total["median_ms"], "model_median_ms": network["median_ms"],
-            "overhead_median_ms": overhead["median_ms"], "overhead_p95_ms": overhead["p95_ms"],
-            "overhead_fraction": overhead["median_ms"] / network["median_ms"], "frames": total["frames"]}
-
-
 # ------------------------------------------------------------------------------------------------
 # The run
 # ------------------------------------------------------------------------------------------------
@@ -367,6 +331,8 @@ def run(args) -> dict:
                         if not args.no_node and scale == 1.0 and (h, w) not in node_done and not _node_measured(report, h, w):
                             log(f"node pipeline overhead {h}x{w} ...")
                             try:
+                                from .ros.overhead import node_overhead  # the ROS layer, at call time
+
                                 row = node_overhead(est, left, right, args.runs, args.warmup, args.max_seconds)
                             except ImportError as e:  # no ROS 2 Python packages here
                                 row = {"error": f"ROS 2 Python packages unavailable: {e}"}

@@ -11,7 +11,7 @@ CORE_MODULES = ["mafnet_ros.model", "mafnet_ros.inference", "mafnet_ros.checkpoi
                 "mafnet_ros.baselines", "mafnet_ros.visualize"]
 # Entry points outside ros/ that dispatch to ROS tools may import mafnet_ros.ros inside a function
 # (at call time, never at import); no other file outside ros/ may import it at all.
-DISPATCHERS = {"cli.py", "bench.py"}
+DISPATCHERS = {"cli.py", "bench.py"}  # bench: the node-overhead row (ros/overhead.py)
 
 
 def imported_modules(path: Path) -> set:
