@@ -90,7 +90,8 @@ def read_checkpoint(path) -> dict:
             f"needs objects outside torch's safe list): {str(exc).splitlines()[0]}"
         ) from exc
     except Exception as exc:  # torch raises many types (EOFError, KeyError, RuntimeError, ...) for bad bytes
-        raise CheckpointError(f"{path} is not a readable checkpoint (truncated or corrupt?): {exc}") from exc
+        raise CheckpointError(f"{path} is not a readable checkpoint: truncated, corrupt or another kind of file "
+                              f"(torch.load: {type(exc).__name__} {exc})") from exc
     if isinstance(payload, dict) and payload.get("format") == FORMAT:
         return payload
     if isinstance(payload, dict) and "state_dict" in payload and "config" in payload:

@@ -246,7 +246,7 @@ def describe(result: dict) -> str:
            else "per image, then averaged over images")
     rng = f", 0 < gt < {result['max_disparity']:g}" if result["max_disparity"] else ""
     h, w = result["image_size"]
-    text = (f"{result['dataset']}: {result['images']} pairs ({w}x{h}), errors {how}{rng}; holes filled as the "
+    text = (f"{result['dataset']}: {result['images']} pairs ({h}x{w}, HxW), errors {how}{rng}; holes filled as the "
             f"KITTI devkit does; percentages in %, EPE in px; time per frame after one warm-up.")
     return text + (f"\nWARNING: {result['warning']}." if result.get("warning") else "")
 

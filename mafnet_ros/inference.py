@@ -310,7 +310,7 @@ class StereoEstimator:
         left, right = as_rgb(left, "left"), as_rgb(right, "right")
         if left.shape != right.shape:
             raise ValueError(
-                f"left and right sizes differ ({left.shape[1]}x{left.shape[0]} vs {right.shape[1]}x{right.shape[0]}): "
+                f"left and right sizes differ ({left.shape[0]}x{left.shape[1]} vs {right.shape[0]}x{right.shape[1]}, HxW): "
                 f"check the rectification"
             )
         h, w = left.shape[:2]

@@ -19,9 +19,11 @@ FORMATS = (".pfm", ".npy", ".png")
 
 def read_rgb(path: str) -> np.ndarray:
     """An image file as HxWx3 uint8 RGB (16-bit files scaled to 8 bits, alpha dropped, mono replicated)."""
+    if not Path(path).is_file():  # before OpenCV, which would print its own warning
+        raise FileNotFoundError(f"cannot read image {path} (no such file)")
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise FileNotFoundError(f"cannot read image {path} (missing or not an image)")
+        raise FileNotFoundError(f"cannot read image {path}: not an image file OpenCV can decode")
     if img.dtype == np.uint16:
         img = (img // 257).astype(np.uint8)
     if img.ndim == 2:
@@ -56,14 +58,15 @@ def preview_path(out: Path) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="mafnet predict", description=__doc__.split("\n\n")[0])
-    p.add_argument("left")
-    p.add_argument("right")
+    p.add_argument("left", help="left rectified image (PNG, JPEG, ...; colour or mono, 8 or 16 bit)")
+    p.add_argument("right", help="right rectified image, same size")
     p.add_argument("-o", "--out", required=True, help="output disparity file (.pfm, .npy or .png)")
     p.add_argument("--checkpoint", default=None, help="checkpoint (default: the shipped weights)")
-    p.add_argument("--device", default="auto")
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default auto)")
     p.add_argument("--backend", default="torch", choices=["torch", "onnxruntime"])
-    p.add_argument("--input-scale", type=float, default=1.0)
-    p.add_argument("--confidence-threshold", type=float, default=0.0)
+    p.add_argument("--input-scale", type=float, default=1.0, help="run the network at this scale (0.5: ~4x faster)")
+    p.add_argument("--confidence-threshold", type=float, default=0.0, help="pixels below it are invalid (0-1)")
+    p.add_argument("--num-threads", type=int, default=0, help="CPU threads (0: the library default)")
     args = p.parse_args(argv)
     out = Path(args.out)
     if out.suffix.lower() not in FORMATS:
@@ -73,7 +76,8 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         left, right = read_rgb(args.left), read_rgb(args.right)
-        est = StereoEstimator.load(args.checkpoint, device=args.device, backend=args.backend)
+        est = StereoEstimator.load(args.checkpoint, device=args.device, backend=args.backend,
+                                   num_threads=args.num_threads)
         est.input_scale = args.input_scale
         est.confidence_threshold = args.confidence_threshold
         t0 = time.perf_counter()
@@ -87,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     vmax = float(np.percentile(finite, 99)) if finite.size else 1.0
     preview = with_colorbar(np.concatenate([left, colorize_disparity(disp, 0.0, vmax)], 1), 0.0, vmax, "disparity [px]")
     cv2.imwrite(str(preview_path(out)), cv2.cvtColor(preview, cv2.COLOR_RGB2BGR))
-    print(f"{out}: {disp.shape[1]}x{disp.shape[0]} disparity, {100 * finite.size / disp.size:.1f}% valid, "
+    print(f"{out}: {disp.shape[0]}x{disp.shape[1]} (HxW) disparity, {100 * finite.size / disp.size:.1f}% valid, "
           f"{dt * 1000:.0f} ms; preview {preview_path(out)}")
     return 0
 

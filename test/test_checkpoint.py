@@ -59,7 +59,7 @@ def test_missing_truncated_and_foreign_files_fail_clearly(tmp_path):
     good = save_checkpoint(MAFNet(MAFNetConfig()), tmp_path / "good.pt")
     data = good.read_bytes()
     (tmp_path / "trunc.pt").write_bytes(data[: len(data) // 2])
-    with pytest.raises(CheckpointError, match="truncated or corrupt"):
+    with pytest.raises(CheckpointError, match="not a readable checkpoint: truncated, corrupt"):
         load_checkpoint(tmp_path / "trunc.pt")
     torch.save({"weights": torch.zeros(3)}, tmp_path / "foreign.pt")
     with pytest.raises(CheckpointError, match="not a mafnet_ros checkpoint"):

@@ -93,7 +93,7 @@ def test_input_scale_returns_input_resolution_and_pixels(estimator):
 
 def test_errors_are_clear(estimator):
     a = np.zeros((32, 64, 3), np.uint8)
-    with pytest.raises(ValueError, match=r"64x32 vs 32x32"):
+    with pytest.raises(ValueError, match=r"32x64 vs 32x32, HxW"):
         estimator.predict(a, np.zeros((32, 32, 3), np.uint8))
     with pytest.raises(ValueError, match="uint8"):
         estimator.predict(a.astype(np.float32), a.astype(np.float32))
@@ -110,7 +110,7 @@ def test_default_weights_message_or_load():
             StereoEstimator.load()
 
 
-def test_predict_cli_writes_all_formats(tmp_path, random_checkpoint):
+def test_predict_cli_writes_all_formats(tmp_path, random_checkpoint, capsys):
     import cv2
 
     from mafnet_ros.cli import main
@@ -136,6 +136,19 @@ def test_predict_cli_writes_all_formats(tmp_path, random_checkpoint):
     assert (png[~np.isfinite(d_npy)] == 0).all()
     assert main(["predict", str(tmp_path / "missing.png"), str(tmp_path / "r.png"), "-o", str(tmp_path / "x.npy"),
                  "--checkpoint", str(random_checkpoint)]) == 1
+    (tmp_path / "text.png").write_text("not an image")
+    assert main(["predict", str(tmp_path / "text.png"), str(tmp_path / "r.png"), "-o", str(tmp_path / "x.npy"),
+                 "--checkpoint", str(random_checkpoint)]) == 1
+    assert "not an image file OpenCV can decode" in capsys.readouterr().err
+    # --num-threads reaches torch (process-wide here: give the tests theirs back)
+    n = torch.get_num_threads()
+    try:
+        assert main(["predict", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "-o", str(tmp_path / "t.npy"),
+                     "--checkpoint", str(random_checkpoint), "--num-threads", "2"]) == 0
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(n)
+    np.testing.assert_allclose(np.load(tmp_path / "t.npy"), d_npy, atol=1e-3, equal_nan=True)
 
 
 def _model_with_trained_looking_bn(variant="mafnet"):

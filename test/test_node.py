@@ -257,7 +257,7 @@ def test_bad_inputs_then_good_frames(ros, random_checkpoint, est):
 
         def mismatch(s):
             return frame(left, right, s)[0], frame(left[:, :96], right[:, :96], s)[1], *frame(left, right, s)[2:]
-        bad(mismatch, "frame dropped: left and right sizes differ (128x64 vs 96x64): check the rectification")
+        bad(mismatch, "frame dropped: left and right sizes differ (64x128 vs 64x96, HxW): check the rectification")
         t += S
         probe.send(*mismatch(t))  # again: dropped, not logged again
         time.sleep(0.3)

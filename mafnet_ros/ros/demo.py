@@ -186,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
     h, w = (int(v) for v in args.size.lower().split("x"))
     spec = SequenceSpec(frames=args.frames, height=h, width=w, namespace=NAMESPACE)
     bag = out / "sample_bag"
-    step(f"mafnet synth-bag {bag}: {spec.frames} frames {w}x{h}, ground truth on "
+    step(f"mafnet synth-bag {bag}: {spec.frames} frames of {h}x{w} (HxW), ground truth on "
          f"{NAMESPACE}/ground_truth/disparity")
     write_sequence(bag, spec, overwrite=True)
 

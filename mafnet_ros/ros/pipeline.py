@@ -152,7 +152,7 @@ class StereoPipeline:
         lrgb, rrgb = _decode(left, "left"), _decode(right, "right")
         if lrgb.shape != rrgb.shape:
             raise InputError(
-                f"left and right sizes differ ({lrgb.shape[1]}x{lrgb.shape[0]} vs {rrgb.shape[1]}x{rrgb.shape[0]}): "
+                f"left and right sizes differ ({lrgb.shape[0]}x{lrgb.shape[1]} vs {rrgb.shape[0]}x{rrgb.shape[1]}, HxW): "
                 f"check the rectification", key="size_mismatch")
         h, w = lrgb.shape[:2]
         problems = []

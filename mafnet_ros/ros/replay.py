@@ -378,8 +378,8 @@ def replay(args) -> dict:
         gt, valid = gt_disparity(gt_msg, record["_cx"])
         pred = record["_pred"]
         if gt.shape != pred.shape:
-            problems["gt_size"] = (f"ground truth is {gt.shape[1]}x{gt.shape[0]}, the images "
-                                   f"{pred.shape[1]}x{pred.shape[0]}: frames not scored")
+            problems["gt_size"] = (f"ground truth is {gt.shape[0]}x{gt.shape[1]}, the images "
+                                   f"{pred.shape[0]}x{pred.shape[1]} (HxW): frames not scored")
             return
         m = disparity_metrics(pred, gt, valid)
         record["metrics"] = m

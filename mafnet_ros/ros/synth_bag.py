@@ -183,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
     except (BagError, ValueError) as err:
         print(f"mafnet synth-bag: {err}", file=sys.stderr)
         return 1
-    print(f"wrote {info['frames']} stereo frames ({w}x{h}) to {args.output}; ground truth on "
+    print(f"wrote {info['frames']} stereo frames of {h}x{w} (HxW) to {args.output}; ground truth on "
           f"{info['gt_topic']}")
     return 0
 
