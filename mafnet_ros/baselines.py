@@ -22,8 +22,8 @@ def _check_pair(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.nda
     left, right = np.asarray(left), np.asarray(right)
     if left.shape != right.shape:
         raise ValueError(
-            f"left and right sizes differ ({left.shape[1]}x{left.shape[0]} vs "
-            f"{right.shape[1]}x{right.shape[0]}): check the rectification"
+            f"left and right sizes differ ({left.shape[0]}x{left.shape[1]} vs "
+            f"{right.shape[0]}x{right.shape[1]}, HxW): check the rectification"
         )
     if left.dtype != np.uint8 or left.ndim not in (2, 3) or (left.ndim == 3 and left.shape[2] != 3):
         raise ValueError(f"expected HxWx3 uint8 RGB or HxW uint8 mono, got {left.dtype} {left.shape}")

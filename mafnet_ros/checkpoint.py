@@ -103,7 +103,10 @@ def read_checkpoint(path) -> dict:
 
 
 def load_checkpoint(path, map_location="cpu") -> tuple[MAFNet, dict]:
-    """Build the MAFNet a checkpoint describes and load its weights (wrapper prefixes stripped)."""
+    """Build the MAFNet a checkpoint describes and load its weights (wrapper prefixes stripped).
+
+    Returns (model, metadata); a training checkpoint's ``train_config`` (what it was trained on)
+    is added to the metadata when the metadata lacks one."""
     payload = read_checkpoint(path)
     try:
         config = MAFNetConfig.from_dict(payload["config"])
@@ -117,4 +120,7 @@ def load_checkpoint(path, map_location="cpu") -> tuple[MAFNet, dict]:
             f"{path} does not match the {config.variant!r} architecture: missing {sorted(missing)[:5]}, "
             f"unexpected {sorted(unexpected)[:5]}"
         )
-    return model.to(map_location), dict(payload.get("metadata", {}))
+    metadata = dict(payload.get("metadata", {}))
+    if isinstance(payload.get("train_config"), dict):
+        metadata.setdefault("train_config", payload["train_config"])
+    return model.to(map_location), metadata

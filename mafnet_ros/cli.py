@@ -8,6 +8,8 @@ from __future__ import annotations
 import importlib
 import sys
 
+from .openmp import limit_spinning
+
 SUBCOMMANDS = {
     "predict": ("mafnet_ros.predict", "one image pair to disparity (.pfm/.npy/.png) plus a colour preview"),
     "export": ("mafnet_ros.export", "ONNX export, checked against torch"),
@@ -28,6 +30,7 @@ def usage() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    limit_spinning()  # before any subcommand imports torch: see mafnet_ros/openmp.py
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
         print(usage())

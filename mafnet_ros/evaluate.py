@@ -121,16 +121,21 @@ def load_dataset(args: argparse.Namespace):
 def training_overlap(metadata: dict, dataset: str, split: str) -> str | None:
     """A warning when the checkpoint was trained on the pairs being scored, else None.
 
-    From its metadata (``training_data``, ``train_split``, written by ``mafnet train``): the same
-    split, or "all" on either side (it holds train and val); Middlebury and ETH3D have one set of
-    scenes for every split. Test splits never overlap (no GT, never trained on).
+    From its metadata (``training_data``, ``train_split``, written by ``mafnet train``; older
+    checkpoints: their ``train_config``): the same split, or "all" on either side (it holds train
+    and val); Middlebury and ETH3D have one set of scenes for every split. Test splits never
+    overlap (no GT, never trained on). Trained on the dataset, split unknown: a "may" warning.
     """
-    trained = metadata.get("training_data") or []
+    config = metadata.get("train_config") if isinstance(metadata.get("train_config"), dict) else {}
+    trained = metadata.get("training_data") or config.get("datasets") or []
     if isinstance(trained, str):
         trained = [trained]
-    train_split = metadata.get("train_split", "train")
+    train_split = metadata.get("train_split") or config.get("train_split")
     if dataset not in trained or "test" in (split, train_split):
         return None
+    if train_split is None:
+        return (f"the checkpoint was trained on {dataset} (split not recorded): it may have seen the scored "
+                f"split {split!r}")
     if dataset in ("middlebury", "eth3d") or split == train_split or "all" in (split, train_split):
         return (f"the checkpoint was trained on {dataset} split {train_split!r}, which contains the scored split "
                 f"{split!r}: these numbers are on training pairs")

@@ -270,8 +270,10 @@ class StereoEstimator:
 
     @staticmethod
     def set_num_threads(n: int) -> None:
-        """Intra-op CPU threads for torch (process-wide); 0 = the library default, i.e. the count
-        torch had before the first change (so a live 4 -> 0 in the node gives it back)."""
+        """Intra-op CPU threads for torch ops run from the calling thread (and the default for
+        threads that start using torch later; OpenMP keeps a count per thread, so the node's
+        worker sets its own). 0 = the library default: the count torch had, in the thread that
+        first changed it, before that change (a live 4 -> 0 in the node gives it back)."""
         if n and n > 0:
             if StereoEstimator._threads_before is None:
                 StereoEstimator._threads_before = torch.get_num_threads()

@@ -13,15 +13,19 @@ at 256x512, 2 threads, median ms; notes/bench/omp_spin_contention_*.txt):
     1000               206-234   338              336                     347-359
     PASSIVE (OMP)      205-227   371              389                     337-383
 
-10 000 costs little or nothing on an idle machine (384x1248, two runs each: 596-690 vs 647-650 ms) and
-halves the latency beside a training run or single-threaded nodes; beside another
-spinning multi-threaded OpenMP process it is 15% slower than the default. A dedicated CPU can
-use ``MAFNET_GOMP_SPINCOUNT=default``; a crowded one may prefer 1000.
+10 000 costs 0-10% on an idle machine and cuts the latency by half beside a training run (which
+itself ran with libgomp's default) and by a quarter beside single-threaded busy processes;
+beside another spinning multi-threaded OpenMP process it is 13-24% slower than the default. A
+dedicated CPU can use ``MAFNET_GOMP_SPINCOUNT=default``; a crowded one may prefer 1000.
 
 libgomp reads the variable once, when it is loaded (the first ``import torch``), so
-:func:`limit_spinning` runs from ``mafnet_ros/__init__.py``, before any torch import of ours.
-A user's own ``GOMP_SPINCOUNT`` or ``OMP_WAIT_POLICY`` wins; ``MAFNET_GOMP_SPINCOUNT`` sets
-another count (``default`` leaves libgomp's). Child processes inherit the setting.
+:func:`limit_spinning` runs first thing in this package's programs: the node (``mafnet_stereo``,
+``mafnet_ros/ros/entry.py``) and the ``mafnet`` command line (``mafnet_ros/cli.py``). Importing
+the package changes nothing (a launch file that imports it must not change the environment of
+the other nodes it starts); a Python program using ``StereoEstimator`` can call
+:func:`limit_spinning` before it imports torch, or set ``GOMP_SPINCOUNT`` itself. A user's own
+``GOMP_SPINCOUNT`` or ``OMP_WAIT_POLICY`` wins; ``MAFNET_GOMP_SPINCOUNT`` sets another count
+(``default`` leaves libgomp's). The programs' child processes inherit the setting.
 """
 from __future__ import annotations
 

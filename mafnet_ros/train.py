@@ -243,6 +243,17 @@ def make_optimizer(model: torch.nn.Module, cfg: TrainConfig):
     return opt, sched
 
 
+def forget_validation_after(path: Path, step: int) -> None:
+    """Drop ``val.jsonl`` lines of steps after ``step``: a run stopped between validating and
+    saving validates those steps again when it resumes, and each step keeps one line."""
+    if not path.is_file():
+        return
+    lines = path.read_text().splitlines()
+    kept = [line for line in lines if line.strip() and json.loads(line).get("step", 0) <= step]
+    if len(kept) != len(lines):
+        path.write_text("".join(line + "\n" for line in kept))
+
+
 def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None) -> dict:
     """Run (or resume) training; returns a summary dict. Checkpoints go to ``cfg.out/last.pt``.
 
@@ -275,6 +286,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
         set_rng_state(payload["rng"])
         if rank == 0:
             print(f"resuming {last} at step {step}", file=sys.stderr)
+            forget_validation_after(out / "val.jsonl", step)
     elif cfg.init:
         payload = read_checkpoint(cfg.init)
         model.load_state_dict({k: v.float() if v.is_floating_point() else v

@@ -52,7 +52,7 @@ def test_mono_input_and_narrow_image():
 
 def test_size_mismatch_and_names():
     left, right = shifted_pair()
-    with pytest.raises(ValueError, match="320x64 vs 300x64"):
+    with pytest.raises(ValueError, match="64x320 vs 64x300, HxW"):
         SGBMBaseline().predict(left, right[:, :300])
     assert [b.name for b in build_baselines("sgbm,bm")] == ["OpenCV SGBM", "OpenCV BM"]
     assert build_baselines("none") == []

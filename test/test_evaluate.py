@@ -119,6 +119,10 @@ def test_training_overlap():
     assert training_overlap(meta("train", ["sceneflow"]), "sceneflow", "test") is None
     assert training_overlap({"training_data": "synthetic-mixed"}, "synthetic-photo", "val") is None  # the shipped weights
     assert training_overlap({}, "kitti2015", "val") is None
+    # older checkpoints: the split from their train_config, else a "may"
+    assert training_overlap({"train_config": {"datasets": ["kitti2015"], "train_split": "all"}}, "kitti2015", "val")
+    assert training_overlap({"train_config": {"datasets": ["kitti2015"], "train_split": "train"}}, "kitti2015", "val") is None
+    assert "may have seen" in training_overlap({"training_data": ["kitti2015"]}, "kitti2015", "val")
 
 
 def test_middlebury_is_a_weighted_per_image_mean(samples):

@@ -110,7 +110,7 @@ def test_default_weights_message_or_load():
             StereoEstimator.load()
 
 
-def test_predict_cli_writes_all_formats(tmp_path, random_checkpoint, capsys):
+def test_predict_cli_writes_all_formats(tmp_path, random_checkpoint, capsys, monkeypatch):
     import cv2
 
     from mafnet_ros.cli import main
@@ -140,7 +140,8 @@ def test_predict_cli_writes_all_formats(tmp_path, random_checkpoint, capsys):
     assert main(["predict", str(tmp_path / "text.png"), str(tmp_path / "r.png"), "-o", str(tmp_path / "x.npy"),
                  "--checkpoint", str(random_checkpoint)]) == 1
     assert "not an image file OpenCV can decode" in capsys.readouterr().err
-    # --num-threads reaches torch (process-wide here: give the tests theirs back)
+    # --num-threads reaches torch (in this thread: give the tests theirs back)
+    monkeypatch.setattr(StereoEstimator, "_threads_before", None)
     n = torch.get_num_threads()
     try:
         assert main(["predict", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "-o", str(tmp_path / "t.npy"),

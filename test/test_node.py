@@ -273,14 +273,14 @@ def test_bad_inputs_then_good_frames(ros, random_checkpoint, est):
             m = frame(left, right, s)
             m[1].data = bytes(m[1].data)[:1000]
             return m
-        bad(truncated, "frame dropped: right image: image data is truncated: 1000 bytes for 128x64 rgb8 with step 384 "
+        bad(truncated, "frame dropped: right image: image data is truncated: 1000 bytes for width x height 128x64 rgb8 with step 384 "
                        "(needs 24576): check the publisher")
 
         def empty(s):
             m = frame(left, right, s)
             m[0].data = b""
             return m
-        bad(empty, "frame dropped: left image: image data is empty (0 bytes for 128x64 rgb8)")
+        bad(empty, "frame dropped: left image: image data is empty (0 bytes for width x height 128x64 rgb8)")
         # zero baseline: disparity published, depth skipped
         s = bad(lambda s: frame(left, right, s, infos=dict(baseline=0.0)),
                 "the stereo baseline is 0 m (right P[3]=-0, must be -fx * baseline < 0)", answered=True)
@@ -489,7 +489,8 @@ def test_model_swap_mid_stream_keeps_live_settings(ros, random_checkpoint, est, 
 
 @pytest.fixture
 def keep_torch_threads():
-    """num_threads also sets torch's process-wide thread count: give the other tests theirs back."""
+    """num_threads also sets torch's thread count (of the thread that sets it, and the default of
+    threads that start later): give the other tests theirs back."""
     n = torch.get_num_threads()
     yield
     torch.set_num_threads(n)
@@ -533,11 +534,12 @@ def test_num_threads_live_with_torch_and_back_to_default(ros, random_checkpoint,
     count is per thread: /diagnostics reports the worker's); 0 gives back the count torch had
     before the node changed it (its default), not the last one set."""
     monkeypatch.setattr(StereoEstimator, "_threads_before", None)
-    default = torch.get_num_threads()
+    default = torch.get_num_threads()  # what a new thread starts with: the worker's default too
     left, right = stereo_pair(seed=13)
     with running("/t_threads", random_checkpoint) as (node, probe):
         params = Params(probe, "/t_threads/mafnet_stereo")
-        for stamp, n, want in ((610, 3, 3), (611, 0, default), (612, 2, 2), (613, 0, default)):
+        for stamp, n, want in ((610, default + 1, default + 1), (611, 0, default), (612, default + 2, default + 2),
+                               (613, 0, default)):
             assert params.set("num_threads", n).successful
             probe.send(*frame(left, right, stamp * S))
             assert probe.wait_for(stamp * S, timeout=30.0) is not None

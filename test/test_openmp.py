@@ -1,4 +1,5 @@
-"""mafnet_ros sets libgomp's spin count before torch loads it (mafnet_ros/openmp.py)."""
+"""The node and the `mafnet` commands set libgomp's spin count before torch loads it
+(mafnet_ros/openmp.py); importing the package does not."""
 import os
 import re
 import subprocess
@@ -6,23 +7,35 @@ import sys
 
 import pytest
 
-CHILD = "import {first}; import torch; torch.ones(64, 64) @ torch.ones(64, 64); import os; print('env', os.environ.get('GOMP_SPINCOUNT'))"
+CHILD = ("{first}; import torch; torch.ones(64, 64) @ torch.ones(64, 64); import os; "
+         "print('env', os.environ.get('GOMP_SPINCOUNT'))")
+LIMIT = "from mafnet_ros.openmp import limit_spinning; limit_spinning()"
 
 
-def spin_count(first="mafnet_ros, torch", **env):
-    """libgomp's own report of its GOMP_SPINCOUNT (OMP_DISPLAY_ENV), and the child's variable."""
+def run(args, **env):
     base = {k: v for k, v in os.environ.items() if k not in ("GOMP_SPINCOUNT", "OMP_WAIT_POLICY", "MAFNET_GOMP_SPINCOUNT")}
-    r = subprocess.run([sys.executable, "-c", CHILD.format(first=first)], capture_output=True, text=True, timeout=120,
-                       env={**base, "OMP_DISPLAY_ENV": "VERBOSE", **env})
-    assert r.returncode == 0, r.stderr[-2000:]
-    if "OPENMP DISPLAY ENVIRONMENT" not in r.stdout + r.stderr:
+    return subprocess.run([sys.executable] + args, capture_output=True, text=True, timeout=120,
+                          env={**base, "OMP_DISPLAY_ENV": "VERBOSE", **env})
+
+
+def reported(r) -> str:
+    """libgomp's own report of the GOMP_SPINCOUNT it read (OMP_DISPLAY_ENV)."""
+    out = r.stdout + r.stderr
+    if "OPENMP DISPLAY ENVIRONMENT" not in out:
         pytest.skip("torch does not run on GNU OpenMP here")
-    reported = re.search(r"GOMP_SPINCOUNT = '(\d+)'", r.stdout + r.stderr)
-    return reported.group(1), r.stdout.split("env ")[-1].strip(), r.stderr
+    return re.search(r"GOMP_SPINCOUNT = '(\d+)'", out).group(1)
+
+
+def spin_count(first=LIMIT, **env):
+    """(libgomp's spin count, the child's GOMP_SPINCOUNT variable, stderr)."""
+    r = run(["-c", CHILD.format(first=first)], **env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return reported(r), r.stdout.split("env ")[-1].strip(), r.stderr
 
 
 def test_spin_count_is_limited_before_torch_loads():
     assert spin_count()[:2] == ("10000", "10000")
+    assert spin_count(first="import mafnet_ros.ros.launch_params")[:2] == ("300000", "None")  # importing changes nothing
 
 
 def test_the_users_choice_wins():
@@ -33,6 +46,15 @@ def test_the_users_choice_wins():
 
 
 def test_too_late_or_bad_value_leaves_libgomp_alone():
-    assert spin_count(first="torch, mafnet_ros")[:2] == ("300000", "None")  # torch came first
-    reported, env, err = spin_count(MAFNET_GOMP_SPINCOUNT="lots")
-    assert (reported, env) == ("300000", "None") and "MAFNET_GOMP_SPINCOUNT='lots' ignored" in err
+    assert spin_count(first="import torch; " + LIMIT)[:2] == ("300000", "None")  # torch came first
+    count, env, err = spin_count(MAFNET_GOMP_SPINCOUNT="lots")
+    assert (count, env) == ("300000", "None") and "MAFNET_GOMP_SPINCOUNT='lots' ignored" in err
+
+
+def test_the_programs_set_it():
+    """`mafnet` (a subcommand that loads torch, then fails on its input) and the node program
+    (failing on a missing model after loading torch, re-executed in between)."""
+    r = run(["-m", "mafnet_ros.cli", "predict", "/nonexistent/l.png", "/nonexistent/r.png", "-o", "/nonexistent/d.npy"])
+    assert r.returncode == 1 and reported(r) == "10000", r.stderr[-2000:]
+    r = run(["-m", "mafnet_ros.ros.entry", "--ros-args", "-p", "model_path:=/nonexistent/m.pt", "-r", "__ns:=/t_omp"])
+    assert r.returncode == 1 and reported(r) == "10000", r.stderr[-2000:]

@@ -10,7 +10,8 @@ import torch
 
 from mafnet_ros.checkpoint import read_checkpoint
 from mafnet_ros.inference import cpu_has_bf16
-from mafnet_ros.train import PRESETS, StepSampler, TrainConfig, build_parser, resolve_config, train
+from mafnet_ros.train import (PRESETS, StepSampler, TrainConfig, build_parser, forget_validation_after, resolve_config,
+                              train)
 
 TINY = dict(datasets=["synthetic-mixed"], synthetic_size=[96, 160], crop=[64, 128], batch_size=2, workers=0,
             val_every=0, log_every=1, ckpt_every=2, keep_every=0, lr=1e-3, warmup_fraction=0.1, amp=False)
@@ -69,6 +70,10 @@ def test_resume_gives_the_same_state_as_an_uninterrupted_run(tmp_path):
     vals = [[json.loads(l) for l in (tmp_path / r / "val.jsonl").read_text().splitlines()] for r in "ab"]
     assert [v["step"] for v in vals[1]] == [2, 4] and vals[0] == vals[1]
     assert a["metadata"]["validation"] == b["metadata"]["validation"] == vals[0][-1]
+    # stopped after validating step 4 but before saving it: resuming from step 2 forgets that line
+    (tmp_path / "b" / "val.jsonl").write_text("".join(json.dumps(v) + "\n" for v in vals[0]))
+    forget_validation_after(tmp_path / "b" / "val.jsonl", 2)
+    assert [json.loads(l)["step"] for l in (tmp_path / "b" / "val.jsonl").read_text().splitlines()] == [2]
 
 
 def run_cli(args, env_extra=None, nproc=None):

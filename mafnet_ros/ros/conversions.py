@@ -60,20 +60,20 @@ def image_to_numpy(msg: Image) -> np.ndarray:
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
     row = w * channels * dt.itemsize
     if h <= 0 or w <= 0:
-        raise ImageConversionError(f"image is empty ({w}x{h}): check the camera driver", "empty")
+        raise ImageConversionError(f"image is empty (width x height {w}x{h}): check the camera driver", "empty")
     if step < row:
         raise ImageConversionError(
-            f"image step {step} is smaller than width x bytes per pixel = {row} ({msg.encoding}, {w}x{h}): "
+            f"image step {step} is smaller than width x bytes per pixel = {row} ({msg.encoding}, width x height {w}x{h}): "
             f"the publisher fills step wrongly", "step"
         )
     buf = np.frombuffer(msg.data, dtype=np.uint8)
     need = step * (h - 1) + row
     if buf.size == 0:
         raise ImageConversionError(
-            f"image data is empty (0 bytes for {w}x{h} {msg.encoding}): check the publisher fills data", "empty")
+            f"image data is empty (0 bytes for width x height {w}x{h} {msg.encoding}): check the publisher fills data", "empty")
     if buf.size < need:
         raise ImageConversionError(
-            f"image data is truncated: {buf.size} bytes for {w}x{h} {msg.encoding} with step {step} "
+            f"image data is truncated: {buf.size} bytes for width x height {w}x{h} {msg.encoding} with step {step} "
             f"(needs {need}): check the publisher or the network (fragmented large messages)", "truncated"
         )
     shape = (h, w) if channels == 1 else (h, w, channels)

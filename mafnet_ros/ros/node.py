@@ -522,7 +522,8 @@ class MafnetStereoNode(Node):
             "frames dropped (unsynchronised)": sync_dropped, "frames processed": self.processed,
             "saturated pixels": "n/a (the estimator does not report it)" if p["saturated"] is None else p["saturated"],
             "device": str(est.device), "backend": est.backend,
-            "cpu threads": "n/a (no frame yet)" if self._cpu_threads is None else self._cpu_threads,
+            "cpu threads": ("n/a (no frame yet)" if self._cpu_threads is None
+                            else "default (0)" if self._cpu_threads == 0 else self._cpu_threads),
             "model": str(est.metadata.get("path", "")), "last_model_error": self._last_model_error or "none",
             "subscribed": bool(self._subs),
             "warm-up": self._warmup_status,

@@ -168,7 +168,7 @@ class StereoPipeline:
             if wrong:
                 side, cam = wrong[0]
                 problems.append(("camera_info_size", (
-                    f"the {side} camera_info describes {cam.width}x{cam.height} images (after binning/ROI) but the "
+                    f"the {side} camera_info describes {cam.width}x{cam.height} (width x height) images (after binning/ROI) but the "
                     f"images are {w}x{h}: publish the camera_info of the rectified stream; depth is skipped")))
             elif why := geom.depth_problem():
                 problems.append(("calibration", why + "; depth is skipped"))

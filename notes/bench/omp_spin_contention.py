@@ -38,10 +38,11 @@ a = torch.randn(1024, 1024)
 while True:
     a = torch.tanh(a @ a / 32)
 """],
-    # two single-threaded busy processes (other nodes: SLAM, planning, drivers)
-    # this project's training run (2 threads and a data worker), from random weights, thrown away
+    # this project's training run (2 threads and a data worker; libgomp's default spin count),
+    # from random weights, thrown away
     "train": ["-m", "mafnet_ros.train", "--preset", "synthetic-cpu", "--steps", "100000", "--val-every", "0",
               "--out", "/tmp/omp_spin_competitor_run", "--no-progress"],
+    # two single-threaded busy processes (other nodes: SLAM, planning, drivers)
     "single2": ["""
 import numpy as np
 a = np.random.rand(300, 300)
