@@ -78,7 +78,7 @@ def test_process_answers_and_stops_on_sigint(random_checkpoint):
     assert proc.returncode == 0, out
     assert "Traceback" not in out, out
     if "sizes differ" in out:  # the bad pair may be dropped for the newer one before it is looked at
-        assert "(128x64 vs 64x64): check the rectification" in out
+        assert "(64x128 vs 64x64, HxW): check the rectification" in out
 
 
 def test_bad_start_says_why(tmp_path):
