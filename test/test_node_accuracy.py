@@ -15,6 +15,7 @@ from ros_helpers import camera_infos, compressed_msg, image_msg, running
 # filling. Measured with the shipped weights of 2026-12-14 (v0.3, 17600 CPU steps, model card in
 # mafnet_ros/weights/README.md): 12.30 px (v0.2: 19.21, v0.1: 24.85); the bound is that plus ~15%.
 # v0.5 (2026-12-16): 12.85 px, JPEG 13.29 (+3%): better on every `mafnet eval` set, not on these 4.
+# v0.6 (2026-12-16): not measured separately; passes the bound in the session's clean-clone run.
 # These small pairs span disparities up to 192 px on a 256-px-wide image, the hardest part of the
 # generator's range. Tighten it when better weights ship.
 EPE_BOUND = 14.0
