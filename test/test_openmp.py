@@ -6,6 +6,12 @@ import subprocess
 import sys
 
 import pytest
+import torch  # noqa: F401 - loads its OpenMP runtime into this process, for the marker below
+
+# Whether torch runs on GNU OpenMP here is a fact about the install, read once: where it does,
+# libgomp's report must appear and every test below can fail.
+pytestmark = pytest.mark.skipif(not any("libgomp" in line for line in open("/proc/self/maps")),
+                                reason="torch does not run on GNU OpenMP (libgomp) here")
 
 CHILD = ("{first}; import torch; torch.ones(64, 64) @ torch.ones(64, 64); import os; "
          "print('env', os.environ.get('GOMP_SPINCOUNT'))")
@@ -21,8 +27,7 @@ def run(args, **env):
 def reported(r) -> str:
     """libgomp's own report of the GOMP_SPINCOUNT it read (OMP_DISPLAY_ENV)."""
     out = r.stdout + r.stderr
-    if "OPENMP DISPLAY ENVIRONMENT" not in out:
-        pytest.skip("torch does not run on GNU OpenMP here")
+    assert "OPENMP DISPLAY ENVIRONMENT" in out, out[-2000:]
     return re.search(r"GOMP_SPINCOUNT = '(\d+)'", out).group(1)
 
 
