@@ -277,8 +277,10 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
         device, memory_format=torch.channels_last)
     opt, sched = make_optimizer(model, cfg)
     step = 0
+    resumed_meta: dict = {}  # the checkpoint's metadata when resuming: wall time and validation so far
     if last.is_file():
         payload = read_checkpoint(last)
+        resumed_meta = payload.get("metadata", {})
         model.load_state_dict(strip_wrapper_prefixes(payload["state_dict"]))
         opt.load_state_dict(payload["optimizer"])
         sched.load_state_dict(payload["scheduler"])
@@ -342,11 +344,8 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
                         step=step, rng=rng_state(), train_config=dataclasses.asdict(cfg))
 
     start_wall = time.time()
-    prev_wall, last_validation = 0.0, {}
-    if last.is_file():
-        prev_meta = read_checkpoint(last).get("metadata", {})
-        prev_wall = float(prev_meta.get("wall_time_s", 0.0))
-        last_validation = dict(prev_meta.get("validation", {}))
+    prev_wall = float(resumed_meta.get("wall_time_s", 0.0))
+    last_validation = dict(resumed_meta.get("validation", {}))
     for batch in loader:
         left = batch["left"].to(device, non_blocking=True).contiguous(memory_format=torch.channels_last)
         right = batch["right"].to(device, non_blocking=True).contiguous(memory_format=torch.channels_last)
