@@ -17,6 +17,47 @@ def _warp_errors(s, offsets):
     return [np.abs(cv2.remap(right, xx - d - k, yy, cv2.INTER_LINEAR) - left).mean(2)[noc] for k in offsets]
 
 
+def _best_shift(left, right, d, sel, deltas=np.arange(-0.5, 0.5001, 0.05, dtype=np.float32)):
+    """Per selected pixel, the shift k minimising the 5x5 SSD between left and right(x - d - k)
+    (cubic sampling, parabolic sub-step fit): 0 where the right view matches its GT exactly."""
+    h, w = d.shape
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    cost = np.stack([cv2.boxFilter((left - cv2.remap(right, xx - d - k, yy, cv2.INTER_CUBIC)) ** 2, -1, (5, 5),
+                                   normalize=False)[sel] for k in deltas])
+    i = np.clip(np.argmin(cost, 0), 1, len(deltas) - 2)
+    c0, c1, c2 = (cost[i + o, np.arange(i.size)] for o in (-1, 0, 1))
+    return deltas[i] + 0.05 * np.clip(0.5 * (c0 - c2) / np.maximum(c0 - 2 * c1 + c2, 1e-9), -1, 1)
+
+
+@pytest.mark.parametrize("family", ["layered", "photo"])
+def test_right_view_has_no_subpixel_bias(family):
+    """The best-matching shift is 0 whatever the sub-pixel phase of the GT. Bilinear rendering of the
+    right view pulled it toward whole-pixel disparity (about -0.03..+0.03 px by quarter of frac(d));
+    cubic rendering: within +-0.01 px. At the training preset's size (224x384): on smaller canvases
+    the photos' texture nears the sampling limit, where cubic too drifts (+0.02 at 128x256)."""
+    ds = SyntheticStereo(family=family, size=(224, 384), max_disparity=192, photometric=False, seed=11, length=4)
+    best, frac = [], []
+    for j in range(len(ds)):
+        s = ds[j]
+        left, right = (cv2.cvtColor(s[k], cv2.COLOR_RGB2GRAY).astype(np.float32) for k in ("left", "right"))
+        d = s["disparity"]
+        h, w = d.shape
+        xx = np.mgrid[0:h, 0:w][1]
+        k5 = np.ones((5, 5), np.uint8)
+        flat = (cv2.dilate(d, k5) - cv2.erode(d, k5)) < 1.5  # no disparity edge in the window
+        inside = cv2.erode((s["noc"] & (xx - d >= 2) & (xx - d <= w - 3)).astype(np.uint8), k5) > 0
+        texture = np.hypot(cv2.Sobel(left, cv2.CV_32F, 1, 0), cv2.Sobel(left, cv2.CV_32F, 0, 1)) / 8 > 4
+        border = np.zeros_like(flat)
+        border[3:-3, 3:-3] = True
+        sel = flat & inside & texture & border
+        best.append(_best_shift(left, right, d, sel))
+        frac.append((d - np.floor(d))[sel])
+    best, quarter = np.concatenate(best), np.floor(np.concatenate(frac) * 4).astype(int)
+    bias = [float(best[quarter == q].mean()) for q in range(4)]
+    assert min(np.sum(quarter == q) for q in range(4)) > 500
+    assert max(abs(b) for b in bias) < 0.015, f"best shift by quarter of frac(d): {bias}"
+
+
 @pytest.mark.parametrize("family", ["layered", "photo"])
 def test_gt_reproduces_left_view_by_warping(family):
     """The clean right view sampled at x - d(x) reproduces the left view, to sub-pixel accuracy:

@@ -570,7 +570,10 @@ class SyntheticStereo:
             if not win.any():
                 continue
             np.copyto(cur, d, where=win)
-            samp = cv2.remap(tex, lx, ly, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
+            # cubic, not bilinear: bilinear's phase error pulled the right view toward whole-pixel
+            # disparities (best-matching shift -0.035..+0.037 px by frac(d), and a phase-dependent blur of
+            # the right view only); cubic: within +-0.008 px. Overshoot is clipped by the camera model.
+            samp = cv2.remap(tex, lx, ly, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT_101)
             np.copyto(right[by:by + bh, xr0:xr1], samp, where=win[..., None])
         return left, right, best, best_r, np.isfinite(best_r)
 
@@ -662,7 +665,7 @@ class SyntheticStereo:
         lc = c[lab_r]
         xs = ((xg + la + lc * yg) / (1 - lb)).astype(np.float32)
         disp_r = np.where(hit, xs - xg, -np.inf).astype(np.float32)
-        right = cv2.remap(canvas, np.where(hit, xs, 0).astype(np.float32), yg, cv2.INTER_LINEAR,
+        right = cv2.remap(canvas, np.where(hit, xs, 0).astype(np.float32), yg, cv2.INTER_CUBIC,  # as layered
                           borderMode=cv2.BORDER_REFLECT_101)
         right = _fill_disocclusions(right, hit)
         return canvas[:, :w].copy(), right, disp[:, :w].copy(), disp_r, hit
