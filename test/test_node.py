@@ -219,13 +219,16 @@ def test_lazy_subscription(ros, random_checkpoint):
         node.destroy_node()
 
 
-def test_bad_inputs_then_good_frames(ros, random_checkpoint, est):
+def test_bad_inputs_then_good_frames(ros, random_checkpoint, est, monkeypatch):
     """Each bad input gets its own warning on /rosout saying what is wrong (once per THROTTLE_S
-    however often it repeats) and is followed by a good frame that is answered."""
+    however often it repeats) and is followed by a good frame that is answered. THROTTLE_S is
+    raised to 30 s here so that a slow machine cannot take the sequence past it (1.8 s measured)."""
     from rcl_interfaces.msg import Log
 
-    from mafnet_ros.ros.node import THROTTLE_S
+    import mafnet_ros.ros.node as node_module
 
+    monkeypatch.setattr(node_module, "THROTTLE_S", 30.0)
+    THROTTLE_S = node_module.THROTTLE_S
     left, right = stereo_pair(seed=7)
     good = expected(est, left, right, 0.0)
     logger = "t_bad.mafnet_stereo"
@@ -315,7 +318,7 @@ def test_bad_inputs_then_good_frames(ros, random_checkpoint, est):
 
         # images without camera_info never synchronise: the node says so once a diagnostics period saw none
         probe.clear()
-        end = time.monotonic() + 3.0
+        end = time.monotonic() + 10.0  # one or two 1 s diagnostics periods, then /rosout (1.5 s measured)
         while time.monotonic() < end and not warned("no synchronised frame"):
             t += S
             probe.send(*frame(left, right, t)[:2], None, None)
@@ -467,6 +470,8 @@ def test_model_swap_mid_stream_keeps_live_settings(ros, random_checkpoint, est, 
     assert all(not np.array_equal(a, b) for i, a in enumerate(images) for b in images[i + 1:]), \
         "the four (model, scale) outputs must differ for this test to tell them apart"
     with running("/t_swap", random_checkpoint, input_scale=scale) as (node, probe):
+        probe.send(*frame(left, right, 499 * S))  # answered by the old model before the swap starts
+        assert probe.wait_for(499 * S, timeout=30.0) is not None
         node.set_parameters([Parameter("model_path", value=str(other))])
         t, end = 500 * S, time.monotonic() + 30.0
         while node._loaded[0] != str(other) and time.monotonic() < end:
@@ -725,7 +730,8 @@ def test_warmup_at_start_compiles(ros, random_checkpoint, est):
     with running("/t_warm", random_checkpoint, warmup_size="64x128", torch_compile=True) as (node, probe):
         got = []
         probe.create_subscription(DiagnosticArray, "/diagnostics", got.append, 10)
-        assert wait_until(lambda: node.warmup_s is not None, 30.0), "the warm-up did not finish"
+        # a cold Inductor cache compiles from scratch: minutes on 2 cores (9 s when warm)
+        assert wait_until(lambda: node.warmup_s is not None, 300.0), "the warm-up did not finish"
         assert node.warmup_s > 0
 
         def warm_value():
@@ -735,4 +741,9 @@ def test_warmup_at_start_compiles(ros, random_checkpoint, est):
         probe.send(*frame(left, right, 900 * S))
         d = probe.wait_for(900 * S)
         assert d is not None and node.processed == 1
-        np.testing.assert_allclose(disp(d), expected(est, left, right, 0.0), atol=2e-3)
+        a, b = disp(d), expected(est, left, right, 0.0)
+        invalid = np.float32(est.disparity_range()[0] - 1)
+        both = (a != invalid) & (b != invalid)
+        # as test_inference's comparison: compiled kernels may move a pixel across the validity rule
+        assert both.mean() > 0.1 and ((a == invalid) != (b == invalid)).mean() < 0.01
+        np.testing.assert_allclose(a[both], b[both], atol=2e-3)

@@ -288,7 +288,7 @@ def test_node_frames_do_not_page_fault(random_checkpoint):
     nothing once the first frames have sized the heap. Measured: 0 per frame here; ~140k when the
     settings are applied in-process after rclpy's threads have started. How many frames sizing the
     heap takes varies (on CI frames 3-4 still grew it by 7-11k faults each, frame 5 faulted none), so
-    the test looks at frames 3-10: most of them (median) fault almost nothing and on average they
+    the test looks at frames 7-14: most of them (median) fault almost nothing and on average they
     stay far below the 140k of a frame that maps its blocks afresh."""
     h, w = 384, 1248
     proc = start("-p", f"model_path:={random_checkpoint}", "-p", "device:=cpu", "-p", "num_threads:=2",
@@ -297,14 +297,14 @@ def test_node_frames_do_not_page_fault(random_checkpoint):
         with _probe_of(proc, "/t_faults") as probe:
             left, right = stereo_pair(h, w)
             counts = []
-            for i in range(1, 11):
+            for i in range(1, 15):
                 probe.send(image_msg(left, stamp_ns=i), image_msg(right, stamp_ns=i), *camera_infos(h=h, w=w, stamp_ns=i))
                 assert probe.wait_for(i, timeout=60.0) is not None, f"no disparity for frame {i}"
                 counts.append(_minor_faults(proc.pid))
     finally:
         out, stopped = _interrupt(proc)
     assert stopped and proc.returncode == 0, out
-    per_frame = np.diff(counts)[1:]  # frames 3..10
+    per_frame = np.diff(counts)[-8:]  # frames 7..14
     msg = f"minor faults per frame at {h}x{w}: {per_frame.tolist()} (counts {counts})"
     print(msg)
     assert np.median(per_frame) < 5000, msg

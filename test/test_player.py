@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 from mafnet_ros.ros.bag import BagReader, BagWriter, qos_to_dict
@@ -105,7 +106,10 @@ def test_play_then_record_over_dds(tmp_path, source_bag):
     assert [m.msg for m in got] == [make_image(i) for i in range(6)]
     assert_independent_readers_agree(out, got)
     gaps = [(b.log_time - a.log_time) / 1e9 for a, b in zip(got, got[1:])]
-    assert all(0.1 < g < 0.6 for g in gaps), gaps  # 0.2 s apart as recorded; the machine is busy
+    # 0.2 s apart as recorded: paced (median), not bunched or stalled (each), 1.0 s in all; one late
+    # delivery on a busy machine moves a gap by its delay and the next by the opposite
+    assert 0.15 < float(np.median(gaps)) < 0.3 and all(0.02 < g < 1.0 for g in gaps), gaps
+    assert 0.7 < sum(gaps) < 1.3, gaps
 
 
 def test_record_stops_on_sigterm_and_rate(tmp_path, source_bag):
@@ -117,7 +121,7 @@ def test_record_stops_on_sigterm_and_rate(tmp_path, source_bag):
                                      "--wait-for-subscribers", "20", "--delay", "0.5"),
                               capture_output=True, text=True, timeout=60)
         assert play.returncode == 0, play.stderr
-        time.sleep(0.5)
+        time.sleep(2.0)  # the last message's delivery and write (milliseconds; 2 s for a busy machine)
         rec.send_signal(signal.SIGTERM)
         assert rec.wait(timeout=30) == 0
         assert "stopped (SIGTERM)" in rec.stderr.read()
