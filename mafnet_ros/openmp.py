@@ -20,7 +20,8 @@ dedicated CPU can use ``MAFNET_GOMP_SPINCOUNT=default``; a crowded one may prefe
 
 libgomp reads the variable once, when it is loaded (the first ``import torch``), so
 :func:`limit_spinning` runs first thing in this package's programs: the node (``mafnet_stereo``,
-``mafnet_ros/ros/entry.py``) and the ``mafnet`` command line (``mafnet_ros/cli.py``). Importing
+``mafnet_ros/ros/entry.py``), the ``mafnet`` command line (``mafnet_ros/cli.py``) and
+``python -m mafnet_ros.train`` (torchrun's form of ``mafnet train``). Importing
 the package changes nothing (a launch file that imports it must not change the environment of
 the other nodes it starts); a Python program using ``StereoEstimator`` can call
 :func:`limit_spinning` before it imports torch, or set ``GOMP_SPINCOUNT`` itself. A user's own

@@ -19,6 +19,11 @@ Multi-GPU / multi-node: launch with ``torchrun --nproc_per_node N -m mafnet_ros.
 """
 from __future__ import annotations
 
+if __name__ == "__main__":  # python -m mafnet_ros.train (torchrun): before torch loads, as `mafnet train` does
+    from mafnet_ros.openmp import limit_spinning
+
+    limit_spinning()
+
 import argparse
 import dataclasses
 import json

@@ -57,9 +57,12 @@ def test_too_late_or_bad_value_leaves_libgomp_alone():
 
 
 def test_the_programs_set_it():
-    """`mafnet` (a subcommand that loads torch, then fails on its input) and the node program
-    (failing on a missing model after loading torch, re-executed in between)."""
+    """`mafnet` (a subcommand that loads torch, then fails on its input), the node program
+    (failing on a missing model after loading torch, re-executed in between) and
+    `python -m mafnet_ros.train` (what torchrun runs)."""
     r = run(["-m", "mafnet_ros.cli", "predict", "/nonexistent/l.png", "/nonexistent/r.png", "-o", "/nonexistent/d.npy"])
     assert r.returncode == 1 and reported(r) == "10000", r.stderr[-2000:]
     r = run(["-m", "mafnet_ros.ros.entry", "--ros-args", "-p", "model_path:=/nonexistent/m.pt", "-r", "__ns:=/t_omp"])
     assert r.returncode == 1 and reported(r) == "10000", r.stderr[-2000:]
+    r = run(["-m", "mafnet_ros.train", "--preset", "no-such-preset"])  # torchrun's form: imports torch, then exits 2
+    assert r.returncode == 2 and reported(r) == "10000", r.stderr[-2000:]
