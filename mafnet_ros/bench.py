@@ -35,7 +35,8 @@ DEFAULT_SIZES = "256x512,384x1248,480x640,720x1280"
 QUICK = {"sizes": "64x128", "variants": "baseline", "backends": "torch", "scales": "1.0,0.5", "runs": 3, "warmup": 1,
          "max_seconds": 5.0}
 TARGET_SIZE = "384x1248"
-MATMUL_N = 2048
+MATMUL_N = 2048  # on a CPU; a GPU needs far larger products to be busy (MATMUL_N_CUDA)
+MATMUL_N_CUDA = 8192
 # bench backend -> (StereoEstimator backend, cuda_graphs, torch_compile)
 BENCH_BACKENDS = {"torch": ("torch", False, False), "onnxruntime": ("onnxruntime", False, False),
                   "torch-compile": ("torch", False, True), "torch-cudagraphs": ("torch", True, False)}
@@ -50,19 +51,36 @@ def synchronize(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def matmul_rate(device: torch.device, dtype=torch.float32, n: int = MATMUL_N, repeats: int = 5) -> float:
-    """Dense n x n matrix product rate in FLOP/s (2 n^3 per product), best of ``repeats``."""
+def matmul_n(device: torch.device) -> int:
+    return MATMUL_N_CUDA if device.type == "cuda" else MATMUL_N
+
+
+def matmul_rate(device: torch.device, dtype=torch.float32, n: int | None = None, repeats: int = 5) -> float:
+    """Dense n x n matrix product rate in FLOP/s (2 n^3 per product), best of ``repeats``.
+
+    On CUDA each timing spans 10 products (one 8192^3 fp16 product is ~1 ms on an H100, so launch
+    and synchronisation would otherwise count), and fp32 products use TF32 exactly when cuDNN's
+    convolutions do (``torch.backends.cudnn.allow_tf32``, on by default): the network's fp32 rows
+    are compared with the rate of the same arithmetic."""
+    n = n or matmul_n(device)
+    per = 10 if device.type == "cuda" else 1
     gen = torch.Generator().manual_seed(0)
     a = torch.rand(n, n, generator=gen).to(device, dtype)
     b = torch.rand(n, n, generator=gen).to(device, dtype)
-    torch.mm(a, b)
-    synchronize(device)
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
+    tf32 = torch.backends.cuda.matmul.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32
+    try:
         torch.mm(a, b)
         synchronize(device)
-        best = min(best, time.perf_counter() - t0)
+        best = float("inf")
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            for _ in range(per):
+                torch.mm(a, b)
+            synchronize(device)
+            best = min(best, (time.perf_counter() - t0) / per)
+    finally:
+        torch.backends.cuda.matmul.allow_tf32 = tf32
     return 2.0 * n**3 / best
 
 
@@ -215,7 +233,21 @@ def backends_for(device: torch.device, spec: str) -> list[str]:
     from .inference import inductor_compiler_problem
 
     compiled = [] if inductor_compiler_problem(device) else ["torch-compile"]  # no C++ compiler: left out
-    return ["torch", *compiled, "onnxruntime"] + (["torch-cudagraphs"] if device.type == "cuda" else [])
+    if device.type != "cuda":
+        return ["torch", *compiled, "onnxruntime"]
+    # onnxruntime without a GPU execution provider would run on the CPU: not a CUDA configuration
+    return ["torch", *compiled] + (["onnxruntime"] if _ort_on_gpu() else []) + ["torch-cudagraphs"]
+
+
+def _ort_on_gpu(providers: list | None = None) -> bool:
+    """Whether onnxruntime's (given, else available) execution providers include a GPU one."""
+    if providers is None:
+        try:
+            import onnxruntime
+        except ImportError:
+            return False
+        providers = onnxruntime.get_available_providers()
+    return any(p in providers for p in ("CUDAExecutionProvider", "TensorrtExecutionProvider"))
 
 
 def precisions_for(device: torch.device, backend: str, spec: str) -> list[str]:
@@ -240,7 +272,21 @@ def precisions_for(device: torch.device, backend: str, spec: str) -> list[str]:
 # The run
 # ------------------------------------------------------------------------------------------------
 
-def run(args) -> dict:
+def finalize(report: dict) -> dict:
+    """Each matmul reference's best rate so far, each row's fraction of it, and the targets
+    (called on the partial report after every configuration and once at the end)."""
+    for mm in report["matmul"].values():
+        mm["flops_per_s"] = max(mm["start"], mm.get("end", 0.0))
+    for r in report["results"]:
+        if r["flop_rate"] is not None:
+            r["matmul_fraction"] = r["flop_rate"] / report["matmul"][r["precision"]]["flops_per_s"]
+    report["targets"] = targets(report)
+    return report
+
+
+def run(args, save=None) -> dict:
+    """The benchmark; ``save(report)`` (if given) gets the partial report after each configuration,
+    so that a run stopped by a time limit still leaves what it measured."""
     from . import __version__
     from .baselines import BMBaseline, SGBMBaseline
     from .inference import PRECISIONS, StereoEstimator, resolve_device
@@ -270,9 +316,11 @@ def run(args) -> dict:
     }
     # each precision is compared with the matmul rate in that precision
     wanted = ["fp32"] + sorted({p for b in backends for p in precisions_for(device, b, args.precisions)} - {"fp32"})
-    log(f"matrix-multiply reference ({MATMUL_N}x{MATMUL_N}, {device}) ...")
+    n = matmul_n(device)
+    log(f"matrix-multiply reference ({n}x{n}, {device}) ...")
     for name in wanted:
-        report["matmul"][name] = {"start": matmul_rate(device, PRECISIONS[name]), "n": MATMUL_N}
+        report["matmul"][name] = {"start": matmul_rate(device, PRECISIONS[name]), "n": n}
+    save = save or (lambda report: None)
     pairs = {(h, w): stereo_pair(h, w) for h, w in sizes}
 
     for baseline in ([] if args.no_opencv else [SGBMBaseline(), BMBaseline()]):
@@ -285,6 +333,7 @@ def run(args) -> dict:
                                       "network_size": None, **latency_stats(times), "peak_mib": mem.peak_mib,
                                       "flops": None, "model_median_ms": None, "flop_rate": None,
                                       "matmul_fraction": None})
+            save(report)
 
     for variant in variants:
         model, weights = build_model(variant, args.checkpoint)
@@ -307,8 +356,10 @@ def run(args) -> dict:
                         if (nh, nw) not in flops_cache:
                             flops_cache[(nh, nw)] = model_flops(est.model, nh, nw, device)
                         flops = flops_cache[(nh, nw)]
-                        # first call at this size: allocations, ORT shape plans, torch.compile's compilation
-                        first_s = _timed(est.predict, left, right)
+                        # first call at this size: allocations, ORT shape plans, torch.compile's compilation,
+                        # the CUDA graph's capture (whose private memory pool is the graph's footprint)
+                        with PeakMemory(device) as first_mem:
+                            first_s = _timed(est.predict, left, right)
 
                         def frame():
                             dt = _timed(est.predict_with_confidence, left, right)
@@ -316,15 +367,20 @@ def run(args) -> dict:
 
                         with PeakMemory(device) as mem:
                             samples = timed_runs(frame, args.runs, args.warmup, args.max_seconds)
+                        peak = mem.peak_mib
+                        if backend == "torch-cudagraphs" and first_mem.peak_mib is not None:
+                            peak = max(peak or 0.0, first_mem.peak_mib)
                         lat = latency_stats(s[0] for s in samples)
                         net = latency_stats(s[1] for s in samples)
                         rate = flops / (net["median_ms"] / 1e3)
                         report["results"].append({
                             "method": f"MAFNet {variant}", "variant": variant, "backend": backend,
-                            "precision": precision, "device": str(device), "scale": scale, "size": f"{h}x{w}",
+                            "precision": precision, "scale": scale, "size": f"{h}x{w}",
+                            # onnxruntime on a CUDA machine without its GPU providers runs on the CPU
+                            "device": "cpu" if backend == "onnxruntime" and not _ort_on_gpu(est.providers) else str(device),
                             "network_size": f"{nh}x{nw}", **lat, "model_median_ms": net["median_ms"],
                             "model_p95_ms": net["p95_ms"], "flops": flops, "flop_rate": rate,
-                            "matmul_fraction": None, "peak_mib": mem.peak_mib, "setup_s": setup_s,
+                            "matmul_fraction": None, "peak_mib": peak, "setup_s": setup_s,
                             "first_call_s": first_s,
                             "weights": weights,
                             "providers": est.providers if backend == "onnxruntime" else None})
@@ -339,18 +395,15 @@ def run(args) -> dict:
                             report["node_overhead"].append({"size": f"{h}x{w}", "variant": variant, "backend": backend,
                                                             "precision": precision, **row})
                             node_done.add((h, w))
+                        save(report)
                 del est
     # The hardware's limit is the best rate seen: a shared VM's speed drifts within a run (we saw
     # one start at half the rate of its end), so the reference is measured again at the end.
     log("matrix-multiply reference again ...")
     for name, mm in report["matmul"].items():
         mm["end"] = matmul_rate(device, PRECISIONS[name])
-        mm["flops_per_s"] = max(mm["start"], mm["end"])
-    for r in report["results"]:
-        if r["flop_rate"] is not None:
-            r["matmul_fraction"] = r["flop_rate"] / report["matmul"][r["precision"]]["flops_per_s"]
-    report["targets"] = targets(report)
-    return report
+    report["complete"] = True
+    return finalize(report)
 
 
 def _node_measured(report: dict, h: int, w: int) -> bool:
@@ -420,9 +473,10 @@ def _config_name(r: dict) -> str:
 
 def format_table(report: dict) -> str:
     lines = [f"device: {report['machine']['device_name']} ({report['machine']['device']}), "
-             f"{report['machine']['torch_threads']} torch threads; dense matmul {MATMUL_N}^2: "
-             + ", ".join(f"{k} {v['flops_per_s'] / 1e9:.1f} GFLOP/s (start {v['start'] / 1e9:.0f}, end {v['end'] / 1e9:.0f})"
-                         for k, v in report["matmul"].items())
+             f"{report['machine']['torch_threads']} torch threads; dense matmul "
+             + ", ".join(f"{k} {v['n']}^2 {v['flops_per_s'] / 1e9:.1f} GFLOP/s (start {v['start'] / 1e9:.0f}, "
+                         f"end {v['end'] / 1e9:.0f})" if "end" in v else f"{k} {v['n']}^2 {v['flops_per_s'] / 1e9:.1f} "
+                         f"GFLOP/s (start only: the run did not finish)" for k, v in report["matmul"].items())
              + " (% mm: of the best rate in the row's precision)",
              "",
              f"{'method':<16} {'backend':<16} {'prec':<5} {'scale':>5} {'size':>9} {'net size':>9} {'median ms':>10} "
@@ -519,12 +573,19 @@ def main(argv: list[str] | None = None) -> int:
         for k, v in QUICK.items():
             if getattr(args, k) == p.get_default(k):
                 setattr(args, k, v)
+    out = Path(args.out)
+
+    def save(report: dict) -> None:  # bench.json after each configuration, "complete": false until the end
+        out.mkdir(parents=True, exist_ok=True)
+        partial = finalize(json.loads(json.dumps(report)))
+        partial["complete"] = False
+        (out / "bench.json").write_text(json.dumps(partial, indent=1))
+
     try:
-        report = run(args)
+        report = run(args, save=save)
     except (ValueError, FileNotFoundError) as e:
         print(f"mafnet bench: {e}", file=sys.stderr)
         return 2
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "bench.json").write_text(json.dumps(report, indent=1))
     table = format_table(report)

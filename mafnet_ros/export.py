@@ -55,15 +55,24 @@ def export_onnx(model: MAFNet, path, height: int = 256, width: int = 512) -> Pat
     return path
 
 
-def providers_for(device: torch.device | str = "cpu") -> list:
-    """onnxruntime execution providers: TensorRT and CUDA first where available and asked for."""
+def providers_for(device: torch.device | str = "cpu", engine_cache: Path | None = None) -> list:
+    """onnxruntime execution providers: TensorRT and CUDA first where available and asked for.
+
+    TensorRT builds an engine per input shape (minutes); with ``engine_cache`` (a folder) it keeps
+    them there (``trt_engine_cache_enable``, and its timing cache), so only the first run at a
+    camera's size pays for the build, and fp16 kernels are allowed (``trt_fp16_enable``)."""
     import onnxruntime as ort
 
     available = ort.get_available_providers()
     wanted = ["CPUExecutionProvider"]
     if torch.device(device).type == "cuda":
         wanted = ["TensorrtExecutionProvider", "CUDAExecutionProvider"] + wanted
-    return [p for p in wanted if p in available]
+    chosen: list = [p for p in wanted if p in available]
+    if engine_cache is not None and "TensorrtExecutionProvider" in chosen:
+        opts = {"trt_engine_cache_enable": True, "trt_engine_cache_path": str(engine_cache),
+                "trt_timing_cache_enable": True, "trt_timing_cache_path": str(engine_cache), "trt_fp16_enable": True}
+        chosen[chosen.index("TensorrtExecutionProvider")] = ("TensorrtExecutionProvider", opts)
+    return chosen
 
 
 class OnnxRuntimeModel:
@@ -77,7 +86,10 @@ class OnnxRuntimeModel:
             opts.intra_op_num_threads = int(num_threads)
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         self.path = Path(path)
-        self.session = ort.InferenceSession(str(path), sess_options=opts, providers=providers_for(device))
+        providers = providers_for(device, engine_cache=self.path.with_suffix(".trt"))
+        if any(isinstance(p, tuple) for p in providers):
+            self.path.with_suffix(".trt").mkdir(parents=True, exist_ok=True)
+        self.session = ort.InferenceSession(str(path), sess_options=opts, providers=providers)
 
     @classmethod
     def for_model(cls, model: MAFNet, metadata: dict | None = None, device="cpu", num_threads: int = 0) -> "OnnxRuntimeModel":

@@ -53,7 +53,8 @@ class CudaGraphNetwork:
                 self.fn(static_l, static_r)
         torch.cuda.current_stream(self.device).wait_stream(side)
         graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(graph):
+        # thread_local: CUDA calls of other threads (a node's callbacks) do not void this capture
+        with torch.cuda.graph(graph, capture_error_mode="thread_local"):
             outputs = self.fn(static_l, static_r)
         return graph, static_l, static_r, outputs
 
@@ -66,6 +67,22 @@ class CudaGraphNetwork:
         static_r.copy_(right)
         graph.replay()
         return tuple(o.clone() for o in outputs)
+
+
+# torch.compile (dynamic=False) compiles once per input shape and precision; Dynamo's default of 8
+# compilations per function then falls back to eager silently (a bench over 4 sizes x 3 precisions,
+# or a node that sees many sizes, would pass it).
+RECOMPILE_LIMIT = 64
+
+
+def allow_recompiles(limit: int = RECOMPILE_LIMIT) -> None:
+    """Raise Dynamo's per-function compilation limit to ``limit`` (never lowers a user's setting)."""
+    import torch._dynamo.config as dynamo_config
+
+    for name in ("recompile_limit", "cache_size_limit"):  # the name changed across torch versions
+        if isinstance(getattr(dynamo_config, name, None), int):
+            setattr(dynamo_config, name, max(getattr(dynamo_config, name), limit))
+            return
 
 
 def cpu_has_bf16() -> bool:
@@ -218,6 +235,8 @@ class StereoEstimator:
         self._graphs = CudaGraphNetwork(self._eager_network, self.device) if cuda_graphs else None
         self.torch_compile = torch_compile
         # what _eager_network calls: the folded model, or its Inductor-compiled wrapper
+        if torch_compile:
+            allow_recompiles()
         self._forward = (torch.compile(self.model, dynamic=False, options={"freezing": True}) if torch_compile
                          else self.model)
 
@@ -326,12 +345,12 @@ class StereoEstimator:
         else:
             sh, sw = h, w
         pair = torch.from_numpy(np.stack([left, right]))  # 2 x h x w x 3
-        if self.device.type == "cuda":
-            pair = pair.pin_memory()
-        t = pair.to(self.device, non_blocking=True).permute(0, 3, 1, 2).float()
         padder = InputPadder(sh, sw, self.config.preprocess.pad_divisor)
-        lt, rt = (x.contiguous(memory_format=torch.channels_last) for x in padder.pad(t[0:1], t[1:2]))
-        with self._lock:
+        with self._lock:  # the transfer too: a CUDA graph capture in another thread must see no other work
+            if self.device.type == "cuda":
+                pair = pair.pin_memory()
+            t = pair.to(self.device, non_blocking=True).permute(0, 3, 1, 2).float()
+            lt, rt = (x.contiguous(memory_format=torch.channels_last) for x in padder.pad(t[0:1], t[1:2]))
             t0 = time.perf_counter()
             d1, conf = self._network(lt, rt)
             if self.device.type == "cuda":

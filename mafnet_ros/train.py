@@ -214,8 +214,11 @@ def set_seed(seed: int) -> None:
 def rng_state() -> dict:
     """RNG states as plain data (tensors, ints, tuples) so checkpoints load with weights_only=True."""
     kind, keys, pos, has_gauss, gauss = np.random.get_state()
-    return {"torch": torch.get_rng_state(), "numpy": (kind, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, gauss),
-            "python": random.getstate()}
+    state = {"torch": torch.get_rng_state(), "numpy": (kind, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, gauss),
+             "python": random.getstate()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
 
 
 def set_rng_state(state: dict) -> None:
@@ -223,6 +226,8 @@ def set_rng_state(state: dict) -> None:
     kind, keys, pos, has_gauss, gauss = state["numpy"]
     np.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, gauss))
     random.setstate(state["python"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
 
 
 def init_distributed() -> tuple[int, int, int]:
@@ -283,6 +288,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
     opt, sched = make_optimizer(model, cfg)
     step = 0
     resumed_meta: dict = {}  # the checkpoint's metadata when resuming: wall time and validation so far
+    scaler_state = None
     if last.is_file():
         payload = read_checkpoint(last)
         resumed_meta = payload.get("metadata", {})
@@ -290,6 +296,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
         opt.load_state_dict(payload["optimizer"])
         sched.load_state_dict(payload["scheduler"])
         step = int(payload["step"])
+        scaler_state = payload.get("scaler")  # CUDA fp16 runs: the loss scale reached
         set_rng_state(payload["rng"])
         if rank == 0:
             print(f"resuming {last} at step {step}", file=sys.stderr)
@@ -327,6 +334,8 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
     val_sets = build_validation_data(cfg) if rank == 0 and cfg.val_every else {}
     use_amp = cfg.amp and device.type == "cuda"
     scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
+    if use_amp and scaler_state:
+        scaler.load_state_dict(scaler_state)
     if cfg.cpu_bf16 and device.type == "cpu" and not cpu_has_bf16():
         raise SystemExit("--cpu-bf16: this CPU has no bf16 support in oneDNN (AMX or AVX512-BF16)")
     use_bf16 = cfg.cpu_bf16 and device.type == "cpu"
@@ -346,7 +355,8 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
         if last_validation:
             meta["validation"] = last_validation  # the latest val.jsonl line (its own "step")
         save_checkpoint(model, path, metadata=meta, optimizer=opt.state_dict(), scheduler=sched.state_dict(),
-                        step=step, rng=rng_state(), train_config=dataclasses.asdict(cfg))
+                        step=step, rng=rng_state(), train_config=dataclasses.asdict(cfg),
+                        **({"scaler": scaler.state_dict()} if use_amp else {}))
 
     start_wall = time.time()
     prev_wall = float(resumed_meta.get("wall_time_s", 0.0))

@@ -89,3 +89,30 @@ def test_backends_for_the_device(capsys):
         bench.backends_for(cpu, "tensorrt")
     assert bench.main(["--backends", "torch-cudagraphs", "--device", "cpu", "--silent", "--no-opencv"]) == 2
     assert "needs a CUDA device" in capsys.readouterr().err
+
+
+def test_partial_report_after_each_configuration():
+    """A run stopped by a time limit leaves what it measured: bench.json is rewritten after each
+    configuration ("complete": false until the end)."""
+    p = bench.build_parser()
+    args = p.parse_args(["--silent", "--no-node"])
+    for k, v in bench.QUICK.items():
+        setattr(args, k, v)
+    saved = []
+    report = bench.run(args, save=lambda r: saved.append(json.loads(json.dumps(bench.finalize(json.loads(json.dumps(r)))))))
+    assert [len(r["results"]) for r in saved] == list(range(1, len(report["results"]) + 1))
+    assert report["complete"] is True and "complete" not in saved[-1]
+    last = saved[-1]  # as a stopped run would leave it: fractions against the start's rates
+    assert all(r["matmul_fraction"] == pytest.approx(r["flop_rate"] / last["matmul"][r["precision"]]["start"])
+               for r in last["results"] if r["flop_rate"] is not None)
+    assert "start only" in bench.format_table(last)
+
+
+def test_onnxruntime_on_cuda_only_with_a_gpu_provider(monkeypatch):
+    assert not bench._ort_on_gpu(["CPUExecutionProvider"])
+    assert bench._ort_on_gpu(["CUDAExecutionProvider", "CPUExecutionProvider"])
+    cuda = torch.device("cuda")  # the list only: nothing runs on it
+    monkeypatch.setattr(bench, "_ort_on_gpu", lambda providers=None: False)
+    assert "onnxruntime" not in bench.backends_for(cuda, "auto") and "torch-cudagraphs" in bench.backends_for(cuda, "auto")
+    monkeypatch.setattr(bench, "_ort_on_gpu", lambda providers=None: True)
+    assert "onnxruntime" in bench.backends_for(cuda, "auto")

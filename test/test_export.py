@@ -67,3 +67,21 @@ def test_onnxruntime_backend_matches_torch_backend(random_checkpoint, tmp_path, 
     assert both.mean() > 0.5 * np.isfinite(a).mean()
     assert np.abs(a[both] - b[both]).mean() < 1e-3
     assert list(tmp_path.glob("*.onnx")), "the export is cached"
+
+
+def test_tensorrt_keeps_its_engines(monkeypatch, tmp_path):
+    """Where onnxruntime has TensorRT, its engines (one per input shape, minutes to build) are cached
+    beside the exported model; CUDA follows, the CPU last; a CPU device asks for the CPU only."""
+    import onnxruntime as ort
+
+    from mafnet_ros.export import providers_for
+
+    monkeypatch.setattr(ort, "get_available_providers", lambda: [
+        "TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider"])
+    trt, cuda, cpu = providers_for("cuda", engine_cache=tmp_path / "m.trt")
+    assert trt[0] == "TensorrtExecutionProvider" and trt[1]["trt_engine_cache_enable"] is True
+    assert trt[1]["trt_engine_cache_path"] == str(tmp_path / "m.trt") and (cuda, cpu) == (
+        "CUDAExecutionProvider", "CPUExecutionProvider")
+    assert providers_for("cpu", engine_cache=tmp_path) == ["CPUExecutionProvider"]
+    monkeypatch.setattr(ort, "get_available_providers", lambda: ["CPUExecutionProvider"])
+    assert providers_for("cuda", engine_cache=tmp_path) == ["CPUExecutionProvider"]

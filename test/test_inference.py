@@ -247,6 +247,9 @@ def test_torch_compile_matches_eager(device):
     model = _model_with_trained_looking_bn()
     eager = StereoEstimator.from_model(model, device=device)
     compiled = StereoEstimator.from_model(model, device=device, torch_compile=True)
+    import torch._dynamo.config as dynamo_config  # one compilation per (size, precision): Dynamo's 8 would not do
+
+    assert getattr(dynamo_config, "recompile_limit", getattr(dynamo_config, "cache_size_limit", 0)) >= 64
     rng = np.random.default_rng(4)
     for _ in range(2):
         left = rng.integers(0, 255, (64, 128, 3), dtype=np.uint8)
@@ -254,5 +257,7 @@ def test_torch_compile_matches_eager(device):
         (a, ca), (b, cb) = eager.predict_with_confidence(left, right), compiled.predict_with_confidence(left, right)
         both = np.isfinite(a) & np.isfinite(b)
         assert both.mean() > 0.1 and (np.isfinite(a) != np.isfinite(b)).mean() < 0.01  # NaN rules at the edges
-        np.testing.assert_allclose(a[both], b[both], atol=2e-3)
-        np.testing.assert_allclose(ca, cb, atol=1e-4)
+        # on CUDA both run TF32 convolutions (cuDNN's default), each with the algorithms it picked
+        atol_d, atol_c = (2e-3, 1e-4) if device == "cpu" else (2e-2, 2e-3)
+        np.testing.assert_allclose(a[both], b[both], atol=atol_d)
+        np.testing.assert_allclose(ca, cb, atol=atol_c)
