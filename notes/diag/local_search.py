@@ -7,7 +7,7 @@ ZNCC search of +-3 px around it (0.25 px steps, parabola fit) should take those 
 if the errors were noise or a bug in the disparity path, it would not. Scored with the package's
 own metrics (holes filled as `mafnet eval` does). Run from the repo root:
 
-    .venv/bin/python notes/diag/local_search.py [CKPT]
+    .venv/bin/python notes/diag/local_search.py [CKPT|-] [real-motorcycle|synthetic-photo|synthetic-layered [N]]
 """
 import sys
 
@@ -45,15 +45,32 @@ def local_search(left, right, d, radius=3.0, step=0.25, k=7):
 
 
 def main() -> None:
-    s = load_real_scene()
-    est = StereoEstimator.load(sys.argv[1] if len(sys.argv) > 1 else None, device="cpu")
-    d1 = est.predict(s["left"], s["right"])
-    rows = {"MAFNet D1": d1, "MAFNet D1 + ZNCC7 +-3 px": local_search(s["left"], s["right"], d1),
-            "OpenCV SGBM": SGBMBaseline().predict(s["left"], s["right"])}
-    print(f"real scene {s['left'].shape[1]}x{s['left'].shape[0]} (width x height)")
-    for name, pred in rows.items():
-        m = score_sample(s, pred, None)
-        print(f"{name:26s} EPE {m['epe']:.2f}  Bad-1 {m['bad1']:.1f}  Bad-2 {m['bad2']:.1f}  Bad-3 {m['bad3']:.1f}")
+    """[CKPT] [DATASET [N]]: DATASET real-motorcycle (default) or a `mafnet eval` synthetic set (its
+    first N pairs, default 10; per-image metrics averaged)."""
+    from argparse import Namespace
+
+    from mafnet_ros.evaluate import load_dataset
+    from mafnet_ros.metrics import aggregate
+
+    ckpt = sys.argv[1] if len(sys.argv) > 1 and sys.argv[1] != "-" else None
+    name = sys.argv[2] if len(sys.argv) > 2 else "real-motorcycle"
+    n = int(sys.argv[3]) if len(sys.argv) > 3 else 10
+    if name == "real-motorcycle":
+        samples = [load_real_scene()]
+    else:
+        ds = load_dataset(Namespace(dataset=name, root=None, split=None, length=50, size=None, seed=None))
+        samples = [ds[i] for i in range(min(n, len(ds)))]
+    est = StereoEstimator.load(ckpt, device="cpu")
+    rows = {"MAFNet D1": [], "MAFNet D1 + ZNCC7 +-3 px": [], "OpenCV SGBM": []}
+    for s in samples:
+        d1 = est.predict(s["left"], s["right"])
+        for key, pred in zip(rows, (d1, local_search(s["left"], s["right"], d1),
+                                    SGBMBaseline().predict(s["left"], s["right"]))):
+            rows[key].append(score_sample(s, pred, None))
+    print(f"{name}: {len(samples)} pair(s), {samples[0]['left'].shape[1]}x{samples[0]['left'].shape[0]} (width x height)")
+    for key, ms in rows.items():
+        m = aggregate(ms, "mean")
+        print(f"{key:26s} EPE {m['epe']:.2f}  Bad-1 {m['bad1']:.1f}  Bad-2 {m['bad2']:.1f}  Bad-3 {m['bad3']:.1f}")
 
 
 if __name__ == "__main__":
