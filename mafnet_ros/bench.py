@@ -17,6 +17,7 @@ configuration) into ``--out``. Never meant to be asserted on: timings depend on 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -219,9 +220,10 @@ def network_size(height: int, width: int, scale: float, divisor: int = 32) -> tu
 
 
 def backends_for(device: torch.device, spec: str) -> list[str]:
-    """torch, torch-compile (``StereoEstimator(torch_compile=True)``) and onnxruntime everywhere,
-    plus torch-cudagraphs (the torch backend replayed as CUDA graphs, ``cuda_graphs=True``) on
-    CUDA; or the given comma list."""
+    """torch, torch-compile (``StereoEstimator(torch_compile=True)``) and onnxruntime on a CPU; on
+    CUDA torch, torch-compile, onnxruntime only where it has a GPU execution provider, and
+    torch-cudagraphs (the torch backend replayed as CUDA graphs, ``cuda_graphs=True``); or the
+    given comma list."""
     if spec != "auto":
         names = [b.strip() for b in spec.split(",") if b.strip()]
         bad = [b for b in names if b not in BENCH_BACKENDS]
@@ -358,7 +360,8 @@ def run(args, save=None) -> dict:
                         flops = flops_cache[(nh, nw)]
                         # first call at this size: allocations, ORT shape plans, torch.compile's compilation,
                         # the CUDA graph's capture (whose private memory pool is the graph's footprint)
-                        with PeakMemory(device) as first_mem:
+                        first_mem = PeakMemory(device)
+                        with first_mem if backend == "torch-cudagraphs" else contextlib.nullcontext():
                             first_s = _timed(est.predict, left, right)
 
                         def frame():
@@ -575,19 +578,23 @@ def main(argv: list[str] | None = None) -> int:
                 setattr(args, k, v)
     out = Path(args.out)
 
-    def save(report: dict) -> None:  # bench.json after each configuration, "complete": false until the end
+    def write_json(report: dict) -> None:  # atomic: a timeout's SIGTERM mid-write leaves the last one
         out.mkdir(parents=True, exist_ok=True)
+        tmp = out / "bench.json.tmp"
+        tmp.write_text(json.dumps(report, indent=1))
+        os.replace(tmp, out / "bench.json")
+
+    def save(report: dict) -> None:  # bench.json after each configuration, "complete": false until the end
         partial = finalize(json.loads(json.dumps(report)))
         partial["complete"] = False
-        (out / "bench.json").write_text(json.dumps(partial, indent=1))
+        write_json(partial)
 
     try:
         report = run(args, save=save)
     except (ValueError, FileNotFoundError) as e:
         print(f"mafnet bench: {e}", file=sys.stderr)
         return 2
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "bench.json").write_text(json.dumps(report, indent=1))
+    write_json(report)
     table = format_table(report)
     (out / "bench.txt").write_text(table + "\n")
     plot(report, out / "bench.png")

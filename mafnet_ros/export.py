@@ -59,8 +59,8 @@ def providers_for(device: torch.device | str = "cpu", engine_cache: Path | None 
     """onnxruntime execution providers: TensorRT and CUDA first where available and asked for.
 
     TensorRT builds an engine per input shape (minutes); with ``engine_cache`` (a folder) it keeps
-    them there (``trt_engine_cache_enable``, and its timing cache), so only the first run at a
-    camera's size pays for the build, and fp16 kernels are allowed (``trt_fp16_enable``)."""
+    them there (``trt_engine_cache_enable``), so only the first run at a camera's size pays for the
+    build. Its precision stays fp32 (TensorRT's default), as the backend's rows say."""
     import onnxruntime as ort
 
     available = ort.get_available_providers()
@@ -69,8 +69,7 @@ def providers_for(device: torch.device | str = "cpu", engine_cache: Path | None 
         wanted = ["TensorrtExecutionProvider", "CUDAExecutionProvider"] + wanted
     chosen: list = [p for p in wanted if p in available]
     if engine_cache is not None and "TensorrtExecutionProvider" in chosen:
-        opts = {"trt_engine_cache_enable": True, "trt_engine_cache_path": str(engine_cache),
-                "trt_timing_cache_enable": True, "trt_timing_cache_path": str(engine_cache), "trt_fp16_enable": True}
+        opts = {"trt_engine_cache_enable": True, "trt_engine_cache_path": str(engine_cache)}
         chosen[chosen.index("TensorrtExecutionProvider")] = ("TensorrtExecutionProvider", opts)
     return chosen
 

@@ -346,7 +346,7 @@ class StereoEstimator:
             sh, sw = h, w
         pair = torch.from_numpy(np.stack([left, right]))  # 2 x h x w x 3
         padder = InputPadder(sh, sw, self.config.preprocess.pad_divisor)
-        with self._lock:  # the transfer too: a CUDA graph capture in another thread must see no other work
+        with self._lock:  # one caller at a time, the transfer included (captures are thread_local)
             if self.device.type == "cuda":
                 pair = pair.pin_memory()
             t = pair.to(self.device, non_blocking=True).permute(0, 3, 1, 2).float()

@@ -91,21 +91,32 @@ def test_backends_for_the_device(capsys):
     assert "needs a CUDA device" in capsys.readouterr().err
 
 
-def test_partial_report_after_each_configuration():
-    """A run stopped by a time limit leaves what it measured: bench.json is rewritten after each
-    configuration ("complete": false until the end)."""
-    p = bench.build_parser()
-    args = p.parse_args(["--silent", "--no-node"])
-    for k, v in bench.QUICK.items():
-        setattr(args, k, v)
-    saved = []
-    report = bench.run(args, save=lambda r: saved.append(json.loads(json.dumps(bench.finalize(json.loads(json.dumps(r)))))))
-    assert [len(r["results"]) for r in saved] == list(range(1, len(report["results"]) + 1))
-    assert report["complete"] is True and "complete" not in saved[-1]
-    last = saved[-1]  # as a stopped run would leave it: fractions against the start's rates
-    assert all(r["matmul_fraction"] == pytest.approx(r["flop_rate"] / last["matmul"][r["precision"]]["start"])
-               for r in last["results"] if r["flop_rate"] is not None)
-    assert "start only" in bench.format_table(last)
+def test_partial_report_after_each_configuration(tmp_path, monkeypatch):
+    """A run stopped part-way (a time limit) leaves what it measured: bench.json is rewritten after
+    each configuration, with "complete": false until the end."""
+    class Stopped(Exception):
+        pass
+
+    calls, timed_runs = [], bench.timed_runs
+
+    def stop_at_the_fourth(*a, **kw):  # SGBM, BM and one network row are measured, then the run stops
+        calls.append(1)
+        if len(calls) == 4:
+            raise Stopped
+        return timed_runs(*a, **kw)
+
+    monkeypatch.setattr(bench, "timed_runs", stop_at_the_fourth)
+    with pytest.raises(Stopped):
+        bench.main(["--quick", "--silent", "--no-node", "--out", str(tmp_path)])
+    partial = json.loads((tmp_path / "bench.json").read_text())
+    assert partial["complete"] is False and len(partial["results"]) == 3
+    assert not (tmp_path / "bench.json.tmp").exists()
+    net = partial["results"][2]  # against the start's rate: the end's was never measured
+    assert net["matmul_fraction"] == pytest.approx(net["flop_rate"] / partial["matmul"][net["precision"]]["start"])
+    assert "start only" in bench.format_table(partial)
+    monkeypatch.setattr(bench, "timed_runs", timed_runs)
+    assert bench.main(["--quick", "--silent", "--no-node", "--out", str(tmp_path)]) == 0
+    assert json.loads((tmp_path / "bench.json").read_text())["complete"] is True
 
 
 def test_onnxruntime_on_cuda_only_with_a_gpu_provider(monkeypatch):

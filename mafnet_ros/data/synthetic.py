@@ -8,7 +8,7 @@ Two families (`SyntheticStereo(family=...)`):
   wires and fences). Textures: photo crops, fractal noise, textureless patches, repetitive
   patterns (stripes, checkers, tiled patches). Both views are rendered by inverse mapping: for a
   plane, the right pixel xr sees the left-coordinate point x = (xr + a + c y) / (1 - b), so every
-  layer is sampled exactly (bilinear, sub-pixel) and a per-pixel z-buffer (largest disparity wins)
+  layer is sampled exactly (bicubic, sub-pixel) and a per-pixel z-buffer (largest disparity wins)
   composites the layers in each view; nearer layers occlude farther ones in both views.
 * ``photo``: stereo from one real photo (the idea of Watson et al., ECCV 2020, with a
   segmentation instead of a monocular depth network). The photo's own segments (felzenszwalb at
@@ -18,7 +18,7 @@ Two families (`SyntheticStereo(family=...)`):
   image edges. The right view is rendered by forward warping with a z-buffer: every left pixel is
   splatted (vectorised, `np.maximum.at` on a key of quantised disparity and segment id) to the two
   right pixels around x - d; the winning segment's plane then gives the exact sub-pixel source
-  x = xr + d_R(xr), sampled bilinearly. Disocclusions (right pixels no left pixel reaches) are
+  x = xr + d_R(xr), sampled bicubically. Disocclusions (right pixels no left pixel reaches) are
   filled by mirroring the adjacent background texture of the same row, so holes are neither
   blurry nor flat (a network must not learn "blur = occluded").
 
