@@ -360,7 +360,7 @@ def run(args, save=None) -> dict:
                         flops = flops_cache[(nh, nw)]
                         # first call at this size: allocations, ORT shape plans, torch.compile's compilation,
                         # the CUDA graph's capture (whose private memory pool is the graph's footprint)
-                        first_mem = PeakMemory(device)
+                        first_mem = PeakMemory(device)  # its peak_mib stays None where not entered
                         with first_mem if backend == "torch-cudagraphs" else contextlib.nullcontext():
                             first_s = _timed(est.predict, left, right)
 
@@ -370,9 +370,7 @@ def run(args, save=None) -> dict:
 
                         with PeakMemory(device) as mem:
                             samples = timed_runs(frame, args.runs, args.warmup, args.max_seconds)
-                        peak = mem.peak_mib
-                        if backend == "torch-cudagraphs" and first_mem.peak_mib is not None:
-                            peak = max(peak or 0.0, first_mem.peak_mib)
+                        peak = max((p for p in (mem.peak_mib, first_mem.peak_mib) if p is not None), default=None)
                         lat = latency_stats(s[0] for s in samples)
                         net = latency_stats(s[1] for s in samples)
                         rate = flops / (net["median_ms"] / 1e3)

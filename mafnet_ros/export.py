@@ -69,6 +69,7 @@ def providers_for(device: torch.device | str = "cpu", engine_cache: Path | None 
         wanted = ["TensorrtExecutionProvider", "CUDAExecutionProvider"] + wanted
     chosen: list = [p for p in wanted if p in available]
     if engine_cache is not None and "TensorrtExecutionProvider" in chosen:
+        Path(engine_cache).mkdir(parents=True, exist_ok=True)
         opts = {"trt_engine_cache_enable": True, "trt_engine_cache_path": str(engine_cache)}
         chosen[chosen.index("TensorrtExecutionProvider")] = ("TensorrtExecutionProvider", opts)
     return chosen
@@ -85,10 +86,8 @@ class OnnxRuntimeModel:
             opts.intra_op_num_threads = int(num_threads)
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         self.path = Path(path)
-        providers = providers_for(device, engine_cache=self.path.with_suffix(".trt"))
-        if any(isinstance(p, tuple) for p in providers):
-            self.path.with_suffix(".trt").mkdir(parents=True, exist_ok=True)
-        self.session = ort.InferenceSession(str(path), sess_options=opts, providers=providers)
+        self.session = ort.InferenceSession(str(path), sess_options=opts,
+                                            providers=providers_for(device, engine_cache=self.path.with_suffix(".trt")))
 
     @classmethod
     def for_model(cls, model: MAFNet, metadata: dict | None = None, device="cpu", num_threads: int = 0) -> "OnnxRuntimeModel":

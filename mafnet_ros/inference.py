@@ -75,14 +75,29 @@ class CudaGraphNetwork:
 RECOMPILE_LIMIT = 64
 
 
-def allow_recompiles(limit: int = RECOMPILE_LIMIT) -> None:
-    """Raise Dynamo's per-function compilation limit to ``limit`` (never lowers a user's setting)."""
+def _recompile_limit_name() -> str | None:
     import torch._dynamo.config as dynamo_config
 
     for name in ("recompile_limit", "cache_size_limit"):  # the name changed across torch versions
         if isinstance(getattr(dynamo_config, name, None), int):
-            setattr(dynamo_config, name, max(getattr(dynamo_config, name), limit))
-            return
+            return name
+    return None
+
+
+def recompile_limit() -> int | None:
+    """Dynamo's per-function compilation limit in force (None where this torch has none)."""
+    import torch._dynamo.config as dynamo_config
+
+    name = _recompile_limit_name()
+    return None if name is None else getattr(dynamo_config, name)
+
+
+def allow_recompiles(limit: int = RECOMPILE_LIMIT) -> None:
+    """Raise Dynamo's per-function compilation limit to ``limit`` (never lowers a user's setting)."""
+    import torch._dynamo.config as dynamo_config
+
+    if (name := _recompile_limit_name()) is not None:
+        setattr(dynamo_config, name, max(getattr(dynamo_config, name), limit))
 
 
 def cpu_has_bf16() -> bool:

@@ -247,9 +247,9 @@ def test_torch_compile_matches_eager(device):
     model = _model_with_trained_looking_bn()
     eager = StereoEstimator.from_model(model, device=device)
     compiled = StereoEstimator.from_model(model, device=device, torch_compile=True)
-    import torch._dynamo.config as dynamo_config  # one compilation per (size, precision): Dynamo's 8 would not do
+    from mafnet_ros.inference import recompile_limit
 
-    assert getattr(dynamo_config, "recompile_limit", getattr(dynamo_config, "cache_size_limit", 0)) >= 64
+    assert recompile_limit() >= 64  # one compilation per (size, precision): Dynamo's default 8 would not do
     rng = np.random.default_rng(4)
     for _ in range(2):
         left = rng.integers(0, 255, (64, 128, 3), dtype=np.uint8)
