@@ -116,3 +116,25 @@ def test_asymmetric_colour_jitter_differs_per_view():
     assert abs(o["right"].mean() / o["left"].mean() - 1) > 1e-3
     sym = Augmentor(crop=(16, 24), asymmetric_prob=0.0, **only_brightness)(s, np.random.default_rng(1))
     np.testing.assert_array_equal(sym["left"], sym["right"])
+
+
+def test_augmentation_stream_is_not_the_scene_stream():
+    """Training gives the generator and the augmentation one seed: their streams must differ. With
+    one stream, a photo scene (the generator's first draw < 0.7) always got its crop at the left."""
+    scenes = SyntheticStereo(family="mixed", size=(224, 384), length=300, seed=0)
+
+    class Coded:  # SyntheticStereo's streams, cheap coded images (x in channel 1) instead of scenes
+        def __len__(self):
+            return len(scenes)
+
+        def __getitem__(self, i):
+            yy, xx = np.mgrid[0:224, 0:384]
+            img = np.stack([np.zeros_like(xx), xx % 256, xx // 256], -1).astype(np.uint8)
+            return {"left": img, "right": img, "disparity": np.zeros((224, 384), np.float32)}
+
+    ts = TrainingSet(Coded(), Augmentor(crop=(128, 256), **IDENTITY), seed=0)
+    x0 = {True: [], False: []}
+    for i in range(300):
+        left = ts[i]["left"]
+        x0[bool(scenes.rng(i).random() < scenes.photo_fraction)].append(int(left[1, 0, 0] + 256 * left[2, 0, 0]))
+    assert max(x0[True]) > 110 and min(x0[False]) < 20, (min(x0[True]), max(x0[True]), min(x0[False]))

@@ -119,13 +119,19 @@ class Augmentor:
         return out
 
 
+AUGMENT_STREAM = 0x61756764  # "augd": the augmentation's own SeedSequence entropy word
+
+
 class TrainingSet(torch.utils.data.Dataset):
     """Torch view of a dataset for training: ``left``/``right`` 3xHxW float32 in [0, 255],
     ``disparity`` 1xHxW float32, ``valid`` 1xHxW bool (GT known and finite).
 
     Keys run past ``len``: key ``e * len + i`` is item i in its e-th pass (epoch), and draws its
-    augmentation from ``np.random.default_rng([seed, e, i])``: a fresh crop, jitter and eraser each
-    epoch, deterministic, the same in any DataLoader worker, independent of the global RNG.
+    augmentation from ``np.random.default_rng([seed, e, i, AUGMENT_STREAM])``: a fresh crop, jitter
+    and eraser each epoch, deterministic, the same in any DataLoader worker, independent of the
+    global RNG. The stream tag keeps it apart from the synthetic generator's scene stream
+    ``[seed, split, i]``: with the same seed, epoch 0 would otherwise replay the scene's own draws
+    (a photo scene's first draw < 0.7 became a crop at the left, a layered one's at the right).
     `mafnet_ros.train.StepSampler` yields such keys.
     """
 
@@ -135,11 +141,14 @@ class TrainingSet(torch.utils.data.Dataset):
     def __len__(self):
         return len(self.base)
 
+    def rng(self, epoch: int, index: int) -> np.random.Generator:
+        return np.random.default_rng([self.seed, int(epoch), int(index), AUGMENT_STREAM])
+
     def __getitem__(self, key):
         epoch, index = divmod(int(key), len(self.base))
         sample = self.base[index]
         if self.augmentor is not None:
-            sample = self.augmentor(sample, np.random.default_rng([self.seed, epoch, index]))
+            sample = self.augmentor(sample, self.rng(epoch, index))
         disp = np.asarray(sample["disparity"], np.float32)
         valid = np.asarray(sample.get("valid", np.ones(disp.shape, bool)), bool) & np.isfinite(disp)
         img = lambda a: torch.from_numpy(np.ascontiguousarray(np.asarray(a, np.float32).transpose(2, 0, 1)))  # noqa: E731
