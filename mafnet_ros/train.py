@@ -87,8 +87,8 @@ class TrainConfig:
 
 PRESETS = {
     "sceneflow": dict(datasets=["sceneflow"], steps=200_000, batch_size=16, crop=[256, 512]),
-    "kitti-finetune": dict(datasets=["kitti2012", "kitti2015"], steps=50_000, batch_size=16,
-                           crop=[256, 512], lr=4e-4),
+    # the paper states one maximum lr (8e-4, the default) for both runs
+    "kitti-finetune": dict(datasets=["kitti2012", "kitti2015"], steps=50_000, batch_size=16, crop=[256, 512]),
     # The shipped weights' recipe on 2 CPU cores. lr 4e-4: batch 4 instead of the paper's 16 (lr scaled
     # by sqrt(4/16)); at 8e-4 the softmax regression saturated early on this data.
     "synthetic-cpu": dict(datasets=["synthetic-mixed"], steps=6_000, batch_size=4, crop=[128, 256], lr=4e-4,
@@ -301,6 +301,28 @@ def make_optimizer(model: torch.nn.Module, cfg: TrainConfig):
     return opt, sched
 
 
+# TrainConfig keys a resumed run may change: where and how often it reports, and on what it runs.
+# Every other key shapes the trajectory (the schedule's length and peak, the data, the loss), which an
+# exact resume keeps: a changed one is refused (OneCycleLR would keep its saved length and peak anyway,
+# and raise once a longer run passes the old end).
+RESUME_MAY_CHANGE = frozenset({"out", "init", "workers", "device", "num_threads", "log_every", "val_every",
+                               "val_samples", "val_size", "ckpt_every", "keep_every"})
+
+# Consecutive steps with a non-finite gradient after which the run stops (one is skipped, not applied).
+MAX_NONFINITE_STEPS = 20
+
+
+def check_resume_config(saved: dict, cfg: TrainConfig, path: Path) -> None:
+    """Refuse to resume ``path`` (saved ``train_config``) under a config that changes the trajectory."""
+    now = dataclasses.asdict(cfg)
+    changed = {k: (saved[k], now[k]) for k in saved.keys() & now.keys() - RESUME_MAY_CHANGE if saved[k] != now[k]}
+    if changed:
+        what = ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in sorted(changed.items()))
+        raise SystemExit(f"mafnet train: {path} was trained with other settings ({what}); resuming continues "
+                         f"that run exactly, so pass its settings again, or start a new run from its weights "
+                         f"with --init {path} --out NEW_DIR")
+
+
 def forget_validation_after(path: Path, step: int) -> None:
     """Drop ``val.jsonl`` lines of steps after ``step``: a run stopped between validating and
     saving validates those steps again when it resumes, and each step keeps one line."""
@@ -339,6 +361,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
     scaler_state = None
     if last.is_file():
         payload = read_checkpoint(last)
+        check_resume_config(payload.get("train_config", {}), cfg, last)
         resumed_meta = payload.get("metadata", {})
         model.load_state_dict(strip_wrapper_prefixes(payload["state_dict"]))
         opt.load_state_dict(payload["optimizer"])
@@ -378,7 +401,8 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
         try:
             from torch.utils.tensorboard import SummaryWriter
 
-            writer = SummaryWriter(str(out / "tb"))
+            # purge_step: a resumed run drops the events logged after its checkpoint (steps > step), as val.jsonl does
+            writer = SummaryWriter(str(out / "tb"), purge_step=step + 1 if step else None)
         except ImportError:
             writer = None
     val_sets = build_validation_data(cfg) if rank == 0 and cfg.val_every else {}
@@ -416,6 +440,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
     start_wall = time.time()
     prev_wall = float(resumed_meta.get("wall_time_s", 0.0))
     last_validation = dict(resumed_meta.get("validation", {}))
+    nonfinite_run = 0
     for batch in loader:
         left = batch["left"].to(device, non_blocking=True).contiguous(memory_format=torch.channels_last)
         right = batch["right"].to(device, non_blocking=True).contiguous(memory_format=torch.channels_last)
@@ -428,7 +453,22 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
         scaler.scale(loss).backward()
         scaler.unscale_(opt)
         grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-        scaler.step(opt)
+        # A non-finite gradient (NaN/inf loss) is skipped, not applied: clipping would scale every
+        # gradient by NaN, and the next checkpoint would overwrite last.pt with NaN weights. With fp16
+        # the scaler skips it itself (and lowers the scale). The norm is the all-reduced one under DDP,
+        # so every rank decides alike.
+        if use_scaler or torch.isfinite(grad_norm):
+            scaler.step(opt)
+        if torch.isfinite(grad_norm):
+            nonfinite_run = 0
+        else:
+            nonfinite_run += 1
+            summary["skipped_steps"] = summary.get("skipped_steps", 0) + 1
+            if rank == 0:
+                print(f"step {step + 1}: non-finite gradient (loss {float(loss):.3g}), step skipped", file=sys.stderr)
+            if nonfinite_run >= MAX_NONFINITE_STEPS:
+                raise SystemExit(f"mafnet train: {nonfinite_run} steps in a row with a non-finite gradient: the "
+                                 f"run diverged; {last} holds the last finite weights (lower --lr?)")
         scaler.update()
         sched.step()
         step += 1

@@ -84,6 +84,7 @@ def test_config_layers_and_presets(tmp_path):
     ft = ["--preset", "kitti-finetune", "--init", "sf.pt"]
     kitti = resolve_config(build_parser().parse_args(ft))
     assert kitti.train_split == "train" and kitti.datasets == ["kitti2012", "kitti2015"]
+    assert kitti.lr == 8e-4  # the paper's one maximum lr (Sec. 3.1), for fine-tuning too
     assert resolve_config(build_parser().parse_args([*ft, "--train-split", "all"])).train_split == "all"
     # CUDA autocast dtype: fp16 (with the loss scaler) unless asked; anything else is refused, from a flag or a file
     assert cfg.cuda_amp_dtype == "fp16"
@@ -131,6 +132,56 @@ def test_resume_gives_the_same_state_as_an_uninterrupted_run(tmp_path):
     (tmp_path / "b" / "val.jsonl").write_text("".join(json.dumps(v) + "\n" for v in vals[0]))
     forget_validation_after(tmp_path / "b" / "val.jsonl", 2)
     assert [json.loads(l)["step"] for l in (tmp_path / "b" / "val.jsonl").read_text().splitlines()] == [2]
+
+
+def test_resume_refuses_a_changed_schedule(tmp_path):
+    """OneCycleLR keeps its saved length and peak: a longer --steps used to crash past the old end."""
+    torch.set_num_threads(1)
+    train(TrainConfig(out=str(tmp_path / "r"), steps=2, **TINY), progress=False)
+    with pytest.raises(SystemExit, match=r"steps 2 -> 300.*--init"):
+        train(TrainConfig(out=str(tmp_path / "r"), steps=300, **TINY), progress=False)
+    with pytest.raises(SystemExit, match=r"lr 0.001 -> 0.0001"):
+        train(TrainConfig(out=str(tmp_path / "r"), steps=2, **{**TINY, "lr": 1e-4}), progress=False)
+    # how often it reports may change
+    assert train(TrainConfig(out=str(tmp_path / "r"), steps=2, **{**TINY, "log_every": 5}), progress=False)["step"] == 2
+
+
+def test_a_non_finite_gradient_is_skipped_not_applied(tmp_path, monkeypatch):
+    import mafnet_ros.train as tr
+
+    torch.set_num_threads(1)
+    real, calls, bad = tr.mafnet_loss, [], {2}
+
+    def loss_with_nan(*a, **k):
+        calls.append(1)
+        loss, terms = real(*a, **k)
+        return (loss * float("nan"), terms) if len(calls) in bad else (loss, terms)
+
+    monkeypatch.setattr(tr, "mafnet_loss", loss_with_nan)
+    summary = train(TrainConfig(out=str(tmp_path / "n"), steps=3, **TINY), progress=False)
+    assert summary["step"] == 3 and summary["skipped_steps"] == 1
+    state = read_checkpoint(tmp_path / "n" / "last.pt")["state_dict"]
+    assert all(torch.isfinite(v).all() for v in state.values() if v.is_floating_point())
+    # a run that keeps producing them stops, its last checkpoint intact
+    calls.clear()
+    bad.update(range(1, 100))
+    monkeypatch.setattr(tr, "MAX_NONFINITE_STEPS", 2)
+    with pytest.raises(SystemExit, match="2 steps in a row"):
+        train(TrainConfig(out=str(tmp_path / "d"), steps=5, **TINY), progress=False)
+
+
+def test_tensorboard_has_one_point_per_step_after_a_resume(tmp_path):
+    event_accumulator = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator")
+    import shutil
+
+    torch.set_num_threads(1)
+    cfg = TrainConfig(out=str(tmp_path / "t"), steps=4, **{**TINY, "keep_every": 2})
+    train(cfg, progress=False)
+    shutil.copy(tmp_path / "t" / "step_0000002.pt", tmp_path / "t" / "last.pt")  # killed after step 2's save
+    train(cfg, progress=False)
+    acc = event_accumulator.EventAccumulator(str(tmp_path / "t" / "tb"))
+    acc.Reload()
+    assert [e.step for e in acc.Scalars("train/loss")] == [1, 2, 3, 4]
 
 
 def run_cli(args, env_extra=None, nproc=None):
