@@ -24,7 +24,7 @@
   <exec_depend>python3-tqdm</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-skimage</exec_depend>
-  <!-- torch, onnxruntime, mcap: no rosdep keys; installed with pip into a venv (see README). -->
+  <!-- torch, onnxruntime, mcap (with zstandard): no rosdep keys; installed with pip into a venv (see README). -->
 
   <test_depend>python3-pytest</test_depend>
 

@@ -26,6 +26,7 @@ setup(
         "tqdm",
         "matplotlib",
         "mcap",
+        "zstandard",  # rosbag2's file/message compression (mcap needs it too)
     ],
     extras_require={
         "onnx": ["onnx", "onnxscript", "onnxruntime"],

@@ -407,3 +407,180 @@ def test_overwrite_rules(tmp_path):
     with pytest.raises(BagError, match="refusing"):
         BagWriter(tmp_path / "notabag", overwrite=True)
     assert (tmp_path / "notabag" / "precious.txt").exists()
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4"])
+def test_chunk_compression_is_the_storage_plugins(tmp_path, compression):
+    """MCAP chunk compression leaves metadata.yaml's compression fields empty, as rosbags does:
+    rosbag2 takes a non-empty compression_format for its own file/message compression."""
+    written = write_sample(tmp_path / "bag", n=5, compression=compression)
+    assert {c.compression for c in _chunk_records(tmp_path / "bag" / "bag_0.mcap")} == {compression}
+    info = yaml.safe_load((tmp_path / "bag" / "metadata.yaml").read_text())[
+        "rosbag2_bagfile_information"]
+    assert (info["compression_format"], info["compression_mode"]) == ("", "")
+    rows = independent_reads(tmp_path / "bag")["rosbags"]
+    expected = sorted(written, key=lambda x: x[1])
+    assert [(t, lt) for t, lt, _ in rows] == [(t, lt) for t, lt, _ in expected]
+    for (_, _, theirs), (_, _, ours) in zip(rows, expected):
+        assert theirs.header.stamp.sec == ours.header.stamp.sec
+        if isinstance(ours, Image):
+            assert theirs.data.tobytes() == bytes(ours.data)
+
+
+def _chunk_records(mcap: Path) -> list:
+    from mcap.reader import SeekingReader
+    from mcap.records import Chunk
+
+    with open(mcap, "rb") as fh:
+        indexes = SeekingReader(fh).get_summary().chunk_indexes
+        out = []
+        for index in indexes:
+            fh.seek(index.chunk_start_offset + 9)
+            out.append(Chunk.read(ReadDataStream(io.BytesIO(fh.read(index.chunk_length - 9)))))
+    return out
+
+
+def _rosbags_image_bag(path: Path, n: int = 4, *, version: int = 9, compression=None,
+                       qos=()) -> list[tuple[int, bytes, np.ndarray]]:
+    """An MCAP bag of images written by rosbags: [(log time, CDR bytes, pixel data)]."""
+    from rosbags.rosbag2 import CompressionFormat, StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    Img, Hdr = store.types["sensor_msgs/msg/Image"], store.types["std_msgs/msg/Header"]
+    Time = store.types["builtin_interfaces/msg/Time"]
+    rows = []
+    writer = Writer(path, version=version, storage_plugin=StoragePlugin.MCAP)
+    if compression is not None:
+        writer.set_compression(compression, CompressionFormat.ZSTD)
+    with writer:
+        conn = writer.add_connection("/cam/left/image_rect", "sensor_msgs/msg/Image",
+                                     typestore=store, offered_qos_profiles=list(qos))
+        for i in range(n):
+            data = np.random.default_rng(i).integers(0, 256, 6 * 8 * 3, dtype=np.uint8)
+            msg = Img(header=Hdr(stamp=Time(sec=10 + i, nanosec=5), frame_id="left"), height=6,
+                      width=8, encoding="rgb8", is_bigendian=0, step=24, data=data)
+            raw = bytes(store.serialize_cdr(msg, conn.msgtype))
+            writer.write(conn, BASE_NS + i, raw)
+            rows.append((BASE_NS + i, raw, data))
+    return rows
+
+
+def test_v8_qos_is_written_with_policy_names(tmp_path):
+    """QoS of a Humble/Iron bag (metadata v8: numeric policies) copied into our v9 bag is written
+    with names: rosbag2 Jazzy's qos.cpp reads v9 policies with rmw_qos_*_from_str."""
+    from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
+                                    QosReliability, QosTime)
+
+    offered = Qos(QosHistory.UNKNOWN, 0, QosReliability.BEST_EFFORT,
+                  QosDurability.TRANSIENT_LOCAL, QosTime(0, 0), QosTime(3, 400),
+                  QosLiveliness.MANUAL_BY_TOPIC, QosTime(9223372036, 854775807), False)
+    _rosbags_image_bag(tmp_path / "humble", n=1, version=8, qos=[offered, offered])
+    meta = yaml.safe_load((tmp_path / "humble" / "metadata.yaml").read_text())
+    assert meta["rosbag2_bagfile_information"]["version"] == 8
+    topic = BagReader(tmp_path / "humble").topics["/cam/left/image_rect"]
+    assert topic.offered_qos_profiles[0]["reliability"] == 2  # v8: numbers
+    with BagWriter(tmp_path / "out") as bag:
+        bag.add_topic(topic.name, topic.type, topic.offered_qos_profiles)
+    expected = {"history": "unknown", "depth": 0, "reliability": "best_effort",
+                "durability": "transient_local", "deadline": {"sec": 0, "nsec": 0},
+                "lifespan": {"sec": 3, "nsec": 400}, "liveliness": "manual_by_topic",
+                "liveliness_lease_duration": {"sec": 9223372036, "nsec": 854775807},
+                "avoid_ros_namespace_conventions": False}
+    info = yaml.safe_load((tmp_path / "out" / "metadata.yaml").read_text())[
+        "rosbag2_bagfile_information"]
+    assert info["topics_with_message_count"][0]["topic_metadata"]["offered_qos_profiles"] == \
+        [expected, expected]
+    assert BagReader(tmp_path / "out").topics[topic.name].offered_qos_profiles == \
+        (expected, expected)  # the channel metadata too
+
+
+@pytest.mark.parametrize("mode", ["MESSAGE", "FILE"])
+def test_rosbag2_compressed_bags_read_back(tmp_path, monkeypatch, mode):
+    """Bags with rosbag2's own zstd compression (``ros2 bag record --compression-mode message |
+    file``), written by rosbags, read back value for value; the bag directory is left as it was
+    and the decompressed file is removed at close."""
+    import tempfile
+
+    from rosbags.rosbag2 import CompressionMode
+
+    (tmp_path / "tmp").mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+
+    path = tmp_path / "theirs"
+    rows = _rosbags_image_bag(path, n=5, compression=getattr(CompressionMode, mode))
+    info = yaml.safe_load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert (info["compression_mode"], info["compression_format"]) == (mode.lower(), "zstd")
+    before = sorted(p.name for p in path.iterdir())
+    assert before == ["metadata.yaml", "theirs.mcap" + (".zstd" if mode == "FILE" else "")]
+    with BagReader(path) as reader:
+        assert reader.recoveries == []
+        assert reader.topics["/cam/left/image_rect"].message_count == 5
+        got = list(reader.messages())
+        assert [m.log_time for m in got] == [t for t, _, _ in rows]
+        assert [m.data for m in got] == [raw for _, raw, _ in rows]  # what `mafnet play` sends
+        for i, (m, (_, _, pixels)) in enumerate(zip(got, rows)):
+            assert (m.msg.header.stamp.sec, m.msg.header.frame_id) == (10 + i, "left")
+            assert bytes(m.msg.data) == pixels.tobytes()
+        assert len(list((tmp_path / "tmp").iterdir())) == (mode == "FILE")
+    assert sorted(p.name for p in path.iterdir()) == before
+    assert list((tmp_path / "tmp").iterdir()) == []
+
+
+def test_message_compression_as_rosbag2_writes_it(tmp_path, capsys):
+    """rosbag2 writes the mode in capitals (compression_options.cpp); a message that is not a
+    zstd frame is a damaged message (BagError on .msg), the others read."""
+    import zstandard
+
+    with BagWriter(tmp_path / "bag") as bag:
+        bag.add_topic("/img", "sensor_msgs/msg/Image")
+        bag.write("/img", zstandard.ZstdCompressor().compress(_cdr(make_image(0))), 5)
+        bag.write("/img", b"not a zstd frame", 6)
+        bag.write("/img", zstandard.ZstdCompressor().compress(_cdr(make_image(2))), 7)
+    _set_compression(tmp_path / "bag", "MESSAGE", "zstd")
+    first, bad, last = BagReader(tmp_path / "bag").messages()
+    assert (first.msg, last.msg) == (make_image(0), make_image(2))
+    assert first.data == _cdr(make_image(0))
+    with pytest.raises(BagError, match=r"/img message at log time 6 .*zstd.*damaged"):
+        bad.msg
+
+
+@pytest.mark.parametrize("mode, fmt", [("message", "lz4"), ("file", "bz2"), ("storage", "zstd")])
+def test_unsupported_rosbag2_compression_is_a_bag_error(tmp_path, mode, fmt):
+    write_sample(tmp_path / "bag", n=1)
+    _set_compression(tmp_path / "bag", mode, fmt)
+    with pytest.raises(BagError, match=f"compression_mode {mode!r}.*compression_format {fmt!r}"):
+        BagReader(tmp_path / "bag")
+
+
+def _cdr(msg) -> bytes:
+    from rclpy.serialization import serialize_message
+    return serialize_message(msg)
+
+
+def _set_compression(bag: Path, mode: str, fmt: str) -> None:
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())
+    meta["rosbag2_bagfile_information"].update(compression_mode=mode, compression_format=fmt)
+    (bag / "metadata.yaml").write_text(yaml.safe_dump(meta))
+
+
+def test_metadata_has_no_yaml_aliases(tmp_path):
+    """Topics sharing one QoS dict (and its durations) are written out in full, no &id/*id."""
+    forever = {"sec": 9223372036, "nsec": 854775807}
+    shared = dict(qos_to_dict(RELIABLE), deadline=forever, liveliness_lease_duration=forever)
+    with BagWriter(tmp_path / "bag") as bag:
+        bag.add_topic("/a", "sensor_msgs/msg/Image", [shared])
+        bag.add_topic("/b", "sensor_msgs/msg/Image", [shared, shared])
+        bag.write("/a", make_image(0), 1)
+    text = (tmp_path / "bag" / "metadata.yaml").read_text()
+    assert "&" not in text and "*" not in text
+    with open(tmp_path / "bag" / "bag_0.mcap", "rb") as fh:
+        from mcap.reader import make_reader
+        reader = make_reader(fh)
+        embedded = [m.metadata["serialized_metadata"] for m in reader.iter_metadata()]
+        channels = [c.metadata["offered_qos_profiles"]
+                    for c in reader.get_summary().channels.values()]
+    assert all("&" not in t and "*" not in t for t in embedded + channels)
+    topics = BagReader(tmp_path / "bag").topics
+    assert topics["/a"].offered_qos_profiles == (shared,)
+    assert topics["/b"].offered_qos_profiles == (shared, shared)

@@ -8,7 +8,10 @@ and ``MSG: pkg/Name``); ``cdr`` messages serialised with rclpy; channel metadata
 and ``topic_type_hash`` (RIHS01 from the installed type description); uncompressed chunks with
 message indexes and a summary with statistics; a ``rosbag2`` metadata record holding
 ``serialized_metadata``; ``metadata.yaml`` (version 9) next to ``<dir>_0.mcap``. Times are
-integer nanoseconds throughout.
+integer nanoseconds throughout. zstd or lz4 chunks are the MCAP storage plugin's own business:
+``compression_format`` and ``compression_mode`` stay empty, since rosbag2's
+``reader_writer_factory.cpp`` opens a bag whose ``compression_format`` is set with its
+``SequentialCompressionReader`` (its file or message compression, which then needs a mode).
 
 Crash safety: ``metadata.yaml`` is written when the bag is opened and rewritten as chunks are
 completed and at close; every completed chunk is flushed to the file at once, so a bag whose
@@ -20,7 +23,9 @@ loaded one at a time from the chunk index (or, for an unfinished file, from a sc
 and merged on a heap, so memory is bounded by the chunks whose time ranges overlap. Each chunk's
 CRC is checked as it is loaded; a damaged chunk (bad compression, CRC mismatch, bad record) is
 reported with its offset and message count and skipped (the records before a bad one kept), and
-reading goes on with the next.
+reading goes on with the next. rosbag2's own zstd compression (``ros2 bag record
+--compression-format zstd --compression-mode file|message``) is undone as it reads (see
+:class:`BagReader`).
 """
 from __future__ import annotations
 
@@ -34,11 +39,13 @@ import re
 import shutil
 import struct
 import sys
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Iterator
 
 import yaml
+import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile
 from mcap.opcode import Opcode
@@ -62,6 +69,17 @@ _FOXY_INFINITE = ({"sec": 2147483647, "nsec": 4294967295}, {"sec": 2147483647, "
 
 class BagError(RuntimeError):
     """A bag cannot be opened, read or written as asked; the message says why and what to do."""
+
+
+class _NoAliasDumper(yaml.SafeDumper):
+    """Writes an object shared by topics out in full each time (no ``&id001``/``*id001``)."""
+
+    def ignore_aliases(self, data) -> bool:
+        return True
+
+
+def _dump_yaml(data) -> str:
+    return yaml.dump(data, Dumper=_NoAliasDumper, sort_keys=False, default_flow_style=False)
 
 
 # --------------------------------------------------------------------------------------------
@@ -181,7 +199,18 @@ def _duration_dict(duration) -> dict:
 
 
 def qos_to_dict(profile) -> dict:
-    """An rclpy QoSProfile in rosbag2's metadata form (version 9: policy names, not numbers)."""
+    """An rclpy QoSProfile, or a profile dict as found in a bag, in rosbag2's metadata form.
+
+    That is version 9's: policy names, not numbers. A dict's numeric policies (metadata v5-v8,
+    Humble/Iron) are named, its other values kept: rosbag2 Jazzy's ``qos.cpp`` reads a v9 policy
+    with ``rmw_qos_*_policy_from_str``, which takes a number for UNKNOWN.
+    """
+    if isinstance(profile, dict):
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, ReliabilityPolicy
+        policies = {"history": HistoryPolicy, "reliability": ReliabilityPolicy,
+                    "durability": DurabilityPolicy, "liveliness": LivelinessPolicy}
+        return {k: _policy(policies[k], v).name.lower() if k in policies else v
+                for k, v in profile.items()}
     return {
         "history": profile.history.name.lower(),
         "depth": int(profile.depth),
@@ -196,11 +225,9 @@ def qos_to_dict(profile) -> dict:
 
 
 def _policy(enum_cls, value):
-    if isinstance(value, int):
-        return enum_cls(value)
     try:
-        return enum_cls[str(value).upper()]
-    except KeyError:
+        return enum_cls(value) if isinstance(value, int) else enum_cls[str(value).upper()]
+    except (KeyError, ValueError):
         raise BagError(f"unknown {enum_cls.__name__} {value!r} in the bag's QoS") from None
 
 
@@ -240,7 +267,7 @@ def dump_qos_profiles(profiles: Iterable[dict]) -> str:
     profiles = list(profiles)
     if not profiles:
         return ""
-    return yaml.safe_dump(profiles, sort_keys=False, default_flow_style=False).strip()
+    return _dump_yaml(profiles).strip()
 
 
 def parse_qos_profiles(value: Any) -> list[dict]:
@@ -277,10 +304,14 @@ class BagMessage:
     data: bytes
     sequence: int = 0
     _msg: Any = field(default=None, repr=False)
+    _damage: str = field(default="", repr=False)  # why ``data`` is not the message's CDR
 
     @property
     def msg(self) -> Any:
         """The rclpy message; BagError when the bytes are not a CDR ``type`` (a damaged bag)."""
+        if self._damage:
+            raise BagError(f"the {self.topic} message at log time {self.log_time} "
+                           f"({len(self.data)} bytes) {self._damage}: the bag is damaged")
         if self._msg is None:
             from rclpy.serialization import deserialize_message
             cls = message_class(self.type)
@@ -334,13 +365,13 @@ class BagWriter:
             raise BagError(f"bad bag directory name {str(path)!r}")
         self.path.mkdir(parents=True)
         self.file_name = f"{self.path.name}_0.mcap"
-        self._compression = compression.lower()
         codecs = {"none": CompressionType.NONE, "zstd": CompressionType.ZSTD,
                   "lz4": CompressionType.LZ4}
-        if self._compression not in codecs:
+        if compression.lower() not in codecs:
             raise BagError(f"compression {compression!r}: choose none, zstd or lz4")
         self._fh = open(self.path / self.file_name, "wb")
-        self._writer = Writer(self._fh, chunk_size=chunk_size, compression=codecs[self._compression],
+        self._writer = Writer(self._fh, chunk_size=chunk_size,
+                              compression=codecs[compression.lower()],
                               index_types=IndexType.ALL, enable_crcs=True)
         self._writer.start(profile="ros2", library=f"mafnet_ros {__version__} (python mcap)")
         self._fh.flush()
@@ -359,9 +390,12 @@ class BagWriter:
     # -- topics --------------------------------------------------------------------------
     def add_topic(self, name: str, type_name: str, offered_qos_profiles: Iterable = (),
                   serialization_format: str = "cdr") -> None:
-        """Declare a topic (once; a second identical call is a no-op). QoS: dicts or QoSProfiles."""
+        """Declare a topic (once; a second identical call is a no-op).
+
+        QoS: QoSProfiles or dicts (a v8 bag's numeric policies are written as names).
+        """
         type_name = normalize_type(type_name)
-        profiles = tuple(p if isinstance(p, dict) else qos_to_dict(p) for p in offered_qos_profiles)
+        profiles = tuple(qos_to_dict(p) for p in offered_qos_profiles)
         if name in self._topics:
             if self._topics[name].type != type_name:
                 raise BagError(f"topic {name} already declared as {self._topics[name].type}, "
@@ -439,7 +473,7 @@ class BagWriter:
                     "type_description_hash": t.type_description_hash},
                  "message_count": counts.get(t.name, 0)}
                 for t in self._topics.values()],
-            "compression_format": "" if self._compression == "none" else self._compression,
+            "compression_format": "",  # chunk compression is the storage plugin's (see top)
             "compression_mode": "",
             "relative_file_paths": [self.file_name],
             "files": [{"path": self.file_name,
@@ -453,8 +487,7 @@ class BagWriter:
     def _write_metadata_yaml(self, final: bool) -> None:
         info = (self._bag_info(self._counts, (self._start, self._end)) if final
                 else self._bag_info(self._flushed_counts, self._flushed_span))
-        text = yaml.safe_dump({"rosbag2_bagfile_information": info}, sort_keys=False,
-                              default_flow_style=False)
+        text = _dump_yaml({"rosbag2_bagfile_information": info})
         tmp = self.path / "metadata.yaml.tmp"
         tmp.write_text(text)
         os.replace(tmp, self.path / "metadata.yaml")
@@ -467,7 +500,7 @@ class BagWriter:
         self._closed = True
         info = self._bag_info(self._counts, (self._start, self._end))
         self._writer.add_metadata("rosbag2", {
-            "serialized_metadata": yaml.safe_dump(info, sort_keys=False, default_flow_style=False),
+            "serialized_metadata": _dump_yaml(info),
             "ROS_DISTRO": ROS_DISTRO})
         self._writer.finish()
         self._fh.flush()
@@ -593,8 +626,9 @@ class _McapFile:
     then), so a large bag is never read twice.
     """
 
-    def __init__(self, path: Path, warn=None):
+    def __init__(self, path: Path, warn=None, shown_as: Path | None = None):
         self.path = path
+        self.shown_as = shown_as or path  # in reports (a decompressed file: the bag's own)
         self.size = path.stat().st_size
         self.recoveries: list[Recovery] = []
         self._warn = warn
@@ -607,7 +641,7 @@ class _McapFile:
         self._damaged: set[int] = set()  # offsets of the damaged chunks already reported
         with open(path, "rb") as fh:
             if fh.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
-                raise BagError(f"{path} is not an MCAP file (bad magic)")
+                raise BagError(f"{self.shown_as} is not an MCAP file (bad magic)")
             summary = None
             try:
                 fh.seek(0)
@@ -685,7 +719,7 @@ class _McapFile:
             pos += 9 + length
         if reason is not None:
             n_messages = sum(self.counts.values())
-            self._report(Recovery(self.path, self.size, pos, reason, n_messages, n_chunks))
+            self._report(Recovery(self.shown_as, self.size, pos, reason, n_messages, n_chunks))
 
     def _note_record(self, record) -> None:
         if isinstance(record, Schema):
@@ -729,7 +763,7 @@ class _McapFile:
         except (ValueError, struct.error, EndOfFile):
             lost = None
         fh.seek(here)
-        self._report(Recovery(self.path, self.size, ref.offset, damage, salvaged, 0, lost,
+        self._report(Recovery(self.shown_as, self.size, ref.offset, damage, salvaged, 0, lost,
                               resumed=True))
 
     # -- reading -------------------------------------------------------------------------
@@ -792,6 +826,15 @@ class BagReader:
     breaks, a damaged chunk is skipped (what can be read of it kept) and reading goes on:
     ``recoveries`` says how much was read and where the file broke, and each is printed to
     stderr once (a damaged chunk when it is reached).
+
+    rosbag2's own compression, as metadata.yaml's ``compression_mode`` (``MESSAGE``, ``FILE``;
+    any case, as rosbag2's ``compression_options.cpp`` reads it) and ``compression_format``
+    say, is undone for zstd, the one format rosbag2 ships; anything else is a BagError. Message
+    mode: each message's data is a zstd frame, decompressed as it is read (one that is not is a
+    damaged message: BagError from ``.msg``). File mode: each ``<file>.zstd`` is decompressed
+    at open, streamed into a temporary directory (removed by :meth:`close`, or at exit), as
+    reading an MCAP seeks (summary at the end, chunk index) where a zstd stream cannot, and a
+    whole split file in memory is unbounded; the bag directory, maybe read-only, is left as is.
     """
 
     def __init__(self, path: str | os.PathLike, *, quiet: bool = False):
@@ -799,15 +842,40 @@ class BagReader:
         if not self.path.exists():
             raise BagError(f"bag {self.path} does not exist")
         self.metadata: dict = {}
+        self._tmp: tempfile.TemporaryDirectory | None = None
         if self.path.is_dir():
             files = self._files_of_directory()
         elif self.path.suffix == ".mcap" or self.path.is_file():
             files = [self.path]
         else:
             raise BagError(f"{self.path} is neither a bag directory nor an .mcap file")
+        mode, fmt = (str(self.metadata.get(k) or "") for k in ("compression_mode",
+                                                                 "compression_format"))
+        compression = mode.lower() if mode.lower() != "none" else ""
+        if compression and (compression not in ("message", "file") or fmt.lower() != "zstd"):
+            raise BagError(f"{self.path}: compression_mode {mode!r} with compression_format "
+                           f"{fmt!r} is not supported (only rosbag2's zstd file or message "
+                           f"compression): convert it with `ros2 bag convert` to an "
+                           f"uncompressed bag")
+        self._unzstd = zstandard.ZstdDecompressor() if compression == "message" else None
         warn = None if quiet else (lambda r: print(f"warning: {r}", file=sys.stderr))
-        self._files = [_McapFile(f, warn) for f in files]
+        self._files = [_McapFile(self._decompressed(f), warn, Path(f"{f} (decompressed)"))
+                       if compression == "file" and f.suffix == ".zstd" else _McapFile(f, warn)
+                       for f in files]
         self.topics = self._collect_topics()
+
+    def _decompressed(self, path: Path) -> Path:
+        if self._tmp is None:
+            self._tmp = tempfile.TemporaryDirectory(prefix="mafnet_bag_")
+        out = Path(self._tmp.name) / path.stem
+        try:
+            with open(path, "rb") as src, open(out, "wb") as dst:
+                shutil.copyfileobj(zstandard.ZstdDecompressor().stream_reader(
+                    src, read_across_frames=True), dst)
+        except zstandard.ZstdError as err:
+            raise BagError(f"{path} is not zstd data ({err}), though metadata.yaml says "
+                           f"compression_mode file") from None
+        return out
 
     @property
     def recoveries(self) -> list[Recovery]:
@@ -888,15 +956,28 @@ class BagReader:
     def _stream(self, f: _McapFile, ids: set[int], index: int):
         for seq, record in enumerate(f.messages(ids)):
             channel = f.channels[record.channel_id]
+            data, damage = bytes(record.data), ""
+            if self._unzstd is not None:
+                try:
+                    # a decompressobj: frames that do not state their size decompress too
+                    data = self._unzstd.decompressobj().decompress(data)
+                except zstandard.ZstdError as err:
+                    damage = f"is not a zstd frame ({err}; compression_mode message)"
             yield (record.log_time, index, seq,
                    BagMessage(channel.topic, f.schemas[channel.schema_id].name, record.log_time,
-                              record.publish_time, bytes(record.data), record.sequence))
+                              record.publish_time, data, record.sequence, _damage=damage))
+
+    def close(self) -> None:
+        """Remove the files decompressed for a file-compressed bag (nothing else to do)."""
+        if self._tmp is not None:
+            self._tmp.cleanup()
+            self._tmp = None
 
     def __enter__(self) -> "BagReader":
         return self
 
     def __exit__(self, *exc) -> None:
-        pass
+        self.close()
 
 
 def format_topics(topics: dict[str, TopicInfo]) -> str:
