@@ -11,7 +11,8 @@ import torch
 
 from mafnet_ros.checkpoint import read_checkpoint
 from mafnet_ros.inference import cpu_has_bf16
-from mafnet_ros.model import MAFNet, MAFNetConfig
+from mafnet_ros.data import SyntheticStereo
+from mafnet_ros.model import MAFNet, MAFNetConfig, mafnet_loss
 from mafnet_ros.train import (PRESETS, StepSampler, TrainConfig, build_parser, build_training_data,
                               build_validation_data, forget_validation_after, resolve_config, train, validate)
 
@@ -194,12 +195,13 @@ def run_cli(args, env_extra=None, nproc=None):
     return json.loads(lines[-1])
 
 
-def test_ddp_two_processes_match_one_process(tmp_path):
+def test_ddp_two_processes_match_one_process(tmp_path, monkeypatch):
     """gloo, 2 ranks x batch 1 vs 1 rank x batch 2, same seed and samples.
 
     Tolerance: the first-step losses agree within 10 % (relative) — they see the same pixels and
     weights, but BatchNorm normalises with per-rank statistics (batch 1 vs 2), the one intended
-    difference. After 3 steps both ranks hold identical weights (DDP averages gradients).
+    difference. After 3 steps both ranks hold identical weights (DDP averages gradients), and
+    those of a one-process replica of the 3 DDP steps (within 0.1 % of the weights' change).
     """
     common = ["--datasets", "synthetic-mixed", "--synthetic-size", "96", "160", "--crop", "64", "128",
               "--batch-size", "2", "--workers", "0", "--val-every", "0", "--log-every", "1", "--steps", "3",
@@ -210,3 +212,36 @@ def test_ddp_two_processes_match_one_process(tmp_path):
     assert ddp["rank_weight_max_abs_diff"] == 0.0
     assert abs(ddp["first_losses"][0] - single["first_losses"][0]) / single["first_losses"][0] < 0.10, (
         ddp["first_losses"], single["first_losses"])
+    # The weights after 3 steps: what DDP must compute, re-computed here in one process (each rank's
+    # half with its own BatchNorm statistics, gradients averaged, clipped, one AdamW step). One
+    # process at batch 2 is no oracle for that: with batch 1 per rank BatchNorm changes the gradient
+    # itself (measured: cosine 0.18 with the batch-2 gradient), though not the first loss (< 0.2 %).
+    from mafnet_ros.train import build_training_data, make_optimizer, set_seed
+
+    cfg = resolve_config(build_parser().parse_args(common + ["--out", str(tmp_path / "oracle")]))
+    set_seed(cfg.seed)
+    cl = torch.channels_last  # as train() runs: at batch 1 per rank the layout alone moves gradients by ~7 %
+    model = MAFNet(MAFNetConfig(variant=cfg.variant, max_disparity=cfg.max_disparity)).to(memory_format=cl)
+    opt, sched = make_optimizer(model, cfg)
+    monkeypatch.setattr(SyntheticStereo, "preload", lambda self: self)  # segment only the 6 pairs' photos
+    data = build_training_data(cfg)
+    ranks = [iter(StepSampler(len(data), 1, 2, r, cfg.seed, 0, cfg.steps)) for r in range(2)]
+    for _ in range(cfg.steps):
+        opt.zero_grad()
+        for sampler in ranks:
+            b = torch.utils.data.default_collate([data[k] for k in next(sampler)])
+            out = model(b["left"].contiguous(memory_format=cl), b["right"].contiguous(memory_format=cl))
+            loss, _ = mafnet_loss(out, b["disparity"], b["valid"], cfg.max_disparity,
+                                  cfg.lambda0, cfg.lambda1)
+            (loss / 2).backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        opt.step()
+        sched.step()
+    expected = torch.cat([p.detach().flatten() for p in model.parameters()])
+    got = MAFNet(MAFNetConfig(variant=cfg.variant, max_disparity=cfg.max_disparity))
+    got.load_state_dict(read_checkpoint(tmp_path / "ddp" / "last.pt")["state_dict"])
+    got = torch.cat([p.detach().flatten() for p in got.parameters()])
+    set_seed(cfg.seed)
+    w0 = torch.cat([p.detach().flatten() for p in MAFNet(MAFNetConfig(variant=cfg.variant)).parameters()])
+    rel = float((got - expected).norm() / (expected - w0).norm())
+    assert rel < 1e-3, rel  # of the 3 steps' weight change (float32 rounding: measured 0 after one step)
