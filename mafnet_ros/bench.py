@@ -2,7 +2,8 @@
 
 For every variant x backend x precision x input_scale x size it times ``StereoEstimator.predict``
 end to end (summarised by ``mafnet_ros.metrics.latency_stats``, as the node and replay do) (numpy in, NaN-marked disparity out) and, inside it, the network alone
-(``StereoEstimator.last_network_s``). The network's FLOPs per frame are counted once per network
+(``StereoEstimator.last_network_s``); a p95 of fewer than :data:`P95_MIN_FRAMES` frames is the
+max, and labelled so (:func:`frame_stats`). The network's FLOPs per frame are counted once per network
 input size with ``torch.utils.flop_counter.FlopCounterMode`` on the torch model; the achieved
 rate (FLOPs / median network time) is set beside a dense matrix product measured on the same
 device in the same run (``torch.mm`` of 2048 x 2048, best of several), which is what "how far from
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import json
 import os
 import platform
@@ -38,6 +40,11 @@ QUICK = {"sizes": "64x128", "variants": "baseline", "backends": "torch", "scales
 TARGET_SIZE = "384x1248"
 MATMUL_N = 2048  # on a CPU; a GPU needs far larger products to be busy (MATMUL_N_CUDA)
 MATMUL_N_CUDA = 8192
+# Fewer frames than this give no p95: np.percentile's lies between the two largest, i.e. is the max.
+# Not a higher --runs default instead: at 720x1280 a 2-core CPU frame takes ~1.7 s, so the 15 s cap
+# still stops there at ~9 frames, while every faster configuration of the default run would take
+# twice as long.
+P95_MIN_FRAMES = 20
 # bench backend -> (StereoEstimator backend, cuda_graphs, torch_compile)
 BENCH_BACKENDS = {"torch": ("torch", False, False), "onnxruntime": ("onnxruntime", False, False),
                   "torch-compile": ("torch", False, True), "torch-cudagraphs": ("torch", True, False)}
@@ -110,6 +117,10 @@ def _status_kb(key: str) -> int | None:
 class PeakMemory:
     """Peak memory above the level at entry, in MiB, over the ``with`` block.
 
+    Not for onnxruntime on CUDA, whose allocations torch does not see (its rows say "not
+    measured"); onnxruntime on the CPU keeps its arena's blocks after a session's first run, so its
+    rows also measure that first run, on a fresh session (``StereoEstimator.reopen_session``).
+
     CUDA: ``torch.cuda.max_memory_allocated`` after a reset (the caching allocator's tensors).
     CPU: the process's peak resident set (``VmHWM``), reset at entry through
     ``/proc/self/clear_refs`` ("5", Linux >= 4.0), minus the resident set at entry; malloc's free
@@ -161,6 +172,16 @@ def timed_runs(fn, runs: int, warmup: int, max_seconds: float, min_runs: int = 3
         if i + 1 >= min_runs and time.perf_counter() - t_start > max_seconds:
             break
     return out
+
+
+def frame_stats(seconds) -> dict:
+    """``latency_stats`` of per-frame times, where fewer than :data:`P95_MIN_FRAMES` frames report
+    the max as ``p95_ms``, with ``p95_is_max`` True (the table marks it)."""
+    stats = latency_stats(seconds)
+    stats["p95_is_max"] = 0 < stats["frames"] < P95_MIN_FRAMES
+    if stats["p95_is_max"]:
+        stats["p95_ms"] = stats["max_ms"]
+    return stats
 
 
 # ------------------------------------------------------------------------------------------------
@@ -252,18 +273,26 @@ def _ort_on_gpu(providers: list | None = None) -> bool:
     return any(p in providers for p in ("CUDAExecutionProvider", "TensorrtExecutionProvider"))
 
 
-def precisions_for(device: torch.device, backend: str, spec: str) -> list[str]:
-    """fp32, plus bf16 for torch on a CPU with native bf16 (AMX / AVX512-BF16); fp32, fp16 and bf16
-    (where supported) for torch on CUDA; fp32 for onnxruntime."""
-    from .inference import cpu_has_bf16
+def precisions_for(device: torch.device, backend: str, spec: str) -> tuple[list[str], list[str]]:
+    """(precisions to run, why each other one is skipped): fp32, plus bf16 for torch on a CPU with
+    native bf16 (AMX / AVX512-BF16); fp32, fp16 and bf16 (where supported) for torch on CUDA; fp32
+    for onnxruntime; or those of the given comma list that StereoEstimator runs for ``backend`` on
+    ``device`` (``inference.precision_problem``)."""
+    from .inference import PRECISIONS, cpu_has_bf16, precision_problem
 
     if spec != "auto":
-        return [p.strip() for p in spec.split(",") if p.strip()]
+        names = [p.strip() for p in spec.split(",") if p.strip()]
+        bad = [p for p in names if p not in PRECISIONS]
+        if bad:
+            raise ValueError(f"unknown precision(s) {bad}; choose from {tuple(PRECISIONS)}")
+        why = {p: precision_problem(device, BENCH_BACKENDS[backend][0], p) for p in names}
+        return ([p for p in names if not why[p]],
+                [f"{backend} {p} on {device} skipped: {why[p]}" for p in names if why[p]])
     if BENCH_BACKENDS[backend][0] != "torch":
-        return ["fp32"]
+        return ["fp32"], []
     if device.type != "cuda":
-        return ["fp32"] + (["bf16"] if cpu_has_bf16() else [])
-    return ["fp32", "fp16"] + (["bf16"] if torch.cuda.is_bf16_supported() else [])
+        return ["fp32"] + (["bf16"] if cpu_has_bf16() else []), []
+    return ["fp32", "fp16"] + (["bf16"] if torch.cuda.is_bf16_supported() else []), []
 
 
 # ------------------------------------------------------------------------------------------------
@@ -314,10 +343,16 @@ def run(args, save=None) -> dict:
                     "mafnet_ros": __version__},
         "settings": {"sizes": [f"{h}x{w}" for h, w in sizes], "variants": variants, "backends": backends,
                      "scales": scales, "runs": args.runs, "warmup": args.warmup, "max_seconds": args.max_seconds},
-        "matmul": {}, "results": [], "node_overhead": [],
+        "matmul": {}, "results": [], "node_overhead": [], "skipped": [],
     }
+    precisions = {}
+    for b in backends:
+        precisions[b], skipped = precisions_for(device, b, args.precisions)
+        for note in skipped:  # a note, not an error: the other configurations still run
+            print(f"mafnet bench: {note}", file=sys.stderr, flush=True)
+        report["skipped"] += skipped
     # each precision is compared with the matmul rate in that precision
-    wanted = ["fp32"] + sorted({p for b in backends for p in precisions_for(device, b, args.precisions)} - {"fp32"})
+    wanted = ["fp32"] + sorted({p for b in backends for p in precisions[b]} - {"fp32"})
     n = matmul_n(device)
     log(f"matrix-multiply reference ({n}x{n}, {device}) ...")
     for name in wanted:
@@ -332,7 +367,7 @@ def run(args, save=None) -> dict:
                 times = timed_runs(lambda: _timed(baseline.predict, left, right), args.runs, args.warmup, args.max_seconds)
             report["results"].append({"method": baseline.name, "variant": None, "backend": "opencv",
                                       "precision": "int16", "device": "cpu", "scale": 1.0, "size": f"{h}x{w}",
-                                      "network_size": None, **latency_stats(times), "peak_mib": mem.peak_mib,
+                                      "network_size": None, **frame_stats(times), "peak_mib": mem.peak_mib,
                                       "flops": None, "model_median_ms": None, "flop_rate": None,
                                       "matmul_fraction": None})
             save(report)
@@ -342,13 +377,18 @@ def run(args, save=None) -> dict:
         model = model.to(device).eval()
         flops_cache = {}
         for backend in backends:
-            for precision in precisions_for(device, backend, args.precisions):
+            for precision in precisions[backend]:
                 t0 = time.perf_counter()
                 log(f"mafnet {variant} {backend} {precision}: setting up ...")
                 est_backend, cuda_graphs, torch_compile = BENCH_BACKENDS[backend]
                 est = StereoEstimator(model, device=str(device), backend=est_backend, num_threads=args.threads,
                                       precision=precision, cuda_graphs=cuda_graphs, torch_compile=torch_compile)
                 setup_s = time.perf_counter() - t0
+                # where the network runs: onnxruntime on a CUDA machine without its GPU providers runs on the CPU
+                run_device = (torch.device("cpu") if backend == "onnxruntime" and not _ort_on_gpu(est.providers)
+                              else device)
+                ort_cpu = backend == "onnxruntime" and run_device.type == "cpu"
+                ort_on_cuda = backend == "onnxruntime" and not ort_cpu  # its memory is not torch's: not measured
                 node_done = set()
                 for scale in scales:
                     est.input_scale = scale
@@ -359,29 +399,35 @@ def run(args, save=None) -> dict:
                             flops_cache[(nh, nw)] = model_flops(est.model, nh, nw, device)
                         flops = flops_cache[(nh, nw)]
                         # first call at this size: allocations, ORT shape plans, torch.compile's compilation,
-                        # the CUDA graph's capture (whose private memory pool is the graph's footprint)
-                        first_mem = PeakMemory(device)  # its peak_mib stays None where not entered
-                        with first_mem if backend == "torch-cudagraphs" else contextlib.nullcontext():
+                        # the CUDA graph's capture (whose private memory pool is the graph's footprint),
+                        # on the CPU ORT's arena growing on a fresh session (later runs reuse its blocks)
+                        first_mem = PeakMemory(run_device)  # its peak_mib stays None where not entered
+                        if ort_cpu:
+                            est.reopen_session()
+                        with first_mem if backend == "torch-cudagraphs" or ort_cpu else contextlib.nullcontext():
                             first_s = _timed(est.predict, left, right)
 
                         def frame():
                             dt = _timed(est.predict_with_confidence, left, right)
                             return dt, est.last_network_s
 
-                        with PeakMemory(device) as mem:
+                        mem = PeakMemory(run_device)
+                        with mem if not ort_on_cuda else contextlib.nullcontext():
                             samples = timed_runs(frame, args.runs, args.warmup, args.max_seconds)
                         peak = max((p for p in (mem.peak_mib, first_mem.peak_mib) if p is not None), default=None)
-                        lat = latency_stats(s[0] for s in samples)
-                        net = latency_stats(s[1] for s in samples)
+                        lat = frame_stats(s[0] for s in samples)
+                        net = frame_stats(s[1] for s in samples)
                         rate = flops / (net["median_ms"] / 1e3)
                         report["results"].append({
                             "method": f"MAFNet {variant}", "variant": variant, "backend": backend,
                             "precision": precision, "scale": scale, "size": f"{h}x{w}",
-                            # onnxruntime on a CUDA machine without its GPU providers runs on the CPU
-                            "device": "cpu" if backend == "onnxruntime" and not _ort_on_gpu(est.providers) else str(device),
+                            "device": str(run_device),
                             "network_size": f"{nh}x{nw}", **lat, "model_median_ms": net["median_ms"],
                             "model_p95_ms": net["p95_ms"], "flops": flops, "flop_rate": rate,
-                            "matmul_fraction": None, "peak_mib": peak, "setup_s": setup_s,
+                            "matmul_fraction": None, "peak_mib": peak,
+                            "peak_note": ("onnxruntime on CUDA: not measured (torch does not see its memory)"
+                                          if ort_on_cuda else None),
+                            "setup_s": setup_s,
                             "first_call_s": first_s,
                             "weights": weights,
                             "providers": est.providers if backend == "onnxruntime" else None})
@@ -398,6 +444,9 @@ def run(args, save=None) -> dict:
                             node_done.add((h, w))
                         save(report)
                 del est
+                gc.collect()  # the CUDA-graph wrapper holds a bound method of est: a reference cycle
+                if device.type == "cuda":
+                    torch.cuda.empty_cache()
     # The hardware's limit is the best rate seen: a shared VM's speed drifts within a run (we saw
     # one start at half the rate of its end), so the reference is measured again at the end.
     log("matrix-multiply reference again ...")
@@ -488,10 +537,15 @@ def format_table(report: dict) -> str:
             v = r.get(key)
             return format(v * scale, fmt) if v is not None else "-"
         lines.append(f"{r['method']:<16} {r['backend']:<16} {r['precision']:<5} {r['scale']:>5.2f} {r['size']:>9} "
-                     f"{r['network_size'] or '-':>9} {r['median_ms']:>10.1f} {r['p95_ms']:>9.1f} "
+                     f"{r['network_size'] or '-':>9} {r['median_ms']:>10.1f} "
+                     f"{format(r['p95_ms'], '.1f') + ('*' if r.get('p95_is_max') else ''):>9} "
                      f"{r['fps']:>7.2f} {f('model_median_ms', '9.1f'):>9} {f('flops', '7.2f', 1e-9):>7} "
                      f"{f('flop_rate', '8.1f', 1e-9):>8} {f('matmul_fraction', '5.0%'):>5} {f('peak_mib', '9.0f'):>9} "
                      f"{f('first_call_s', '10.2f'):>10}")
+    if any(r.get("p95_is_max") for r in report["results"]):
+        lines.append(f"* p95 ms: the max (fewer than {P95_MIN_FRAMES} frames are too few for a 95th percentile)")
+    lines += [f"peak MiB -: {note}" for note in sorted({r.get("peak_note") for r in report["results"]} - {None})]
+    lines += [f"skipped: {note}" for note in report.get("skipped", [])]
     if report["node_overhead"]:
         lines += ["", "node overhead (StereoPipeline.process on Image messages, depth on, minus the network):"]
         for r in report["node_overhead"]:
@@ -551,7 +605,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fp32,fp16,bf16 or auto (fp32, and bf16 for torch on a CPU with native bf16; fp32, fp16, "
                         "bf16 for torch on CUDA)")
     p.add_argument("--scales", default="1.0,0.5", help="input_scale values")
-    p.add_argument("--runs", type=int, default=10, help="timed runs per configuration (at most)")
+    p.add_argument("--runs", type=int, default=10,
+                   help=f"timed runs per configuration (at most; with fewer than {P95_MIN_FRAMES}, p95 is the max)")
     p.add_argument("--warmup", type=int, default=2, help="untimed runs per configuration")
     p.add_argument("--max-seconds", type=float, default=15.0,
                    help="stop a configuration's timed runs after this long (at least 3 runs)")

@@ -4,16 +4,19 @@ The graph takes ``left``, ``right`` (B x 3 x H x W float RGB in [0, 255], H and 
 and returns ``disparity`` (D1) and ``confidence``, both B x 1 x H x W. AFFA runs through its
 matrix-product DFT (``MAFNet.set_exportable``), which equals torch.fft and, unlike it, runs in
 onnxruntime at any size. Also home of :class:`OnnxRuntimeModel`, the ``onnxruntime`` backend of
-StereoEstimator (exported on first use and cached).
+StereoEstimator (exported on first use, checked against torch and cached).
 """
 from __future__ import annotations
 
 import argparse
 import copy
 import hashlib
+import json
 import os
 import sys
 import time
+import uuid
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +25,9 @@ import torch
 from .model import MAFNet
 
 OPSET = 18
+MAX_SIDE = 32 * 128  # the exported graph's dynamic height and width go up to this
+TOLERANCE_PX = 1e-3  # parity: max mean |onnx - torch| disparity (px), for `mafnet export` and first use
+GPU_PROVIDERS = ("TensorrtExecutionProvider", "CUDAExecutionProvider")
 
 
 class ExportWrapper(torch.nn.Module):
@@ -36,27 +42,43 @@ class ExportWrapper(torch.nn.Module):
         return out["d1"], out["confidence"]
 
 
-def export_onnx(model: MAFNet, path, height: int = 256, width: int = 512) -> Path:
-    """Export ``model`` to ``path`` with dynamic batch-1 height and width (multiples of 32)."""
+def export_onnx(model: MAFNet, path, height: int = 256, width: int = 512, tolerance: float | None = None) -> Path:
+    """Export ``model`` to ``path`` with dynamic batch-1 height and width (multiples of 32).
+
+    Written to a temporary file of its own beside ``path``, then renamed onto it: concurrent
+    exports to one path (two nodes starting) each publish a whole file. With ``tolerance``, the
+    file is published only if onnxruntime matches torch at height x width (:func:`parity_problem`);
+    otherwise RuntimeError and nothing is written."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     wrapper = ExportWrapper(model).eval()
     example = (torch.rand(1, 3, height, width) * 255, torch.rand(1, 3, height, width) * 255)
-    h32 = torch.export.Dim("h32", min=1, max=128)
-    w32 = torch.export.Dim("w32", min=1, max=128)
+    h32 = torch.export.Dim("h32", min=1, max=MAX_SIDE // 32)
+    w32 = torch.export.Dim("w32", min=1, max=MAX_SIDE // 32)
     shape = {2: 32 * h32, 3: 32 * w32}
-    tmp = path.with_name(path.name + ".tmp")
-    with torch.no_grad():
-        program = torch.onnx.export(wrapper, example, dynamic_shapes=({**shape}, {**shape}), input_names=["left", "right"],
-                                    output_names=["disparity", "confidence"], opset_version=OPSET, dynamo=True,
-                                    external_data=False, verbose=False)
-        program.save(str(tmp))
-    os.replace(tmp, path)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp")
+    try:
+        with torch.no_grad():
+            program = torch.onnx.export(wrapper, example, dynamic_shapes=({**shape}, {**shape}), input_names=["left", "right"],
+                                        output_names=["disparity", "confidence"], opset_version=OPSET, dynamo=True,
+                                        external_data=False, verbose=False)
+            program.save(tmp)
+        if tolerance is not None and (why := parity_problem(check_parity(model, tmp, [(height, width)]), tolerance)):
+            import onnxruntime
+
+            raise RuntimeError(f"the ONNX export of the {model.config.variant!r} model is not cached: {why} "
+                               f"(torch {torch.__version__}, onnxruntime {onnxruntime.__version__}); "
+                               f"use backend torch")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
     return path
 
 
 def providers_for(device: torch.device | str = "cpu", engine_cache: Path | None = None) -> list:
-    """onnxruntime execution providers: TensorRT and CUDA first where available and asked for.
+    """onnxruntime execution providers: TensorRT and CUDA first where available and asked for,
+    on the device's GPU (``device_id``; "cuda" is torch's current device).
 
     TensorRT builds an engine per input shape (minutes); with ``engine_cache`` (a folder) it keeps
     them there (``trt_engine_cache_enable``), so only the first run at a camera's size pays for the
@@ -64,19 +86,44 @@ def providers_for(device: torch.device | str = "cpu", engine_cache: Path | None 
     import onnxruntime as ort
 
     available = ort.get_available_providers()
-    wanted = ["CPUExecutionProvider"]
-    if torch.device(device).type == "cuda":
-        wanted = ["TensorrtExecutionProvider", "CUDAExecutionProvider"] + wanted
-    chosen: list = [p for p in wanted if p in available]
-    if engine_cache is not None and "TensorrtExecutionProvider" in chosen:
+    device = torch.device(device)
+    if device.type != "cuda":
+        return ["CPUExecutionProvider"]
+    if device.index is None:
+        device = torch.device("cuda", torch.cuda.current_device() if torch.cuda.is_available() else 0)
+    options = {p: {"device_id": device.index} for p in GPU_PROVIDERS}
+    if engine_cache is not None and "TensorrtExecutionProvider" in available:
         Path(engine_cache).mkdir(parents=True, exist_ok=True)
-        opts = {"trt_engine_cache_enable": True, "trt_engine_cache_path": str(engine_cache)}
-        chosen[chosen.index("TensorrtExecutionProvider")] = ("TensorrtExecutionProvider", opts)
-    return chosen
+        options["TensorrtExecutionProvider"].update(trt_engine_cache_enable=True,
+                                                    trt_engine_cache_path=str(engine_cache))
+    return [(p, options[p]) for p in GPU_PROVIDERS if p in available] + ["CPUExecutionProvider"]
+
+
+def cache_path(model: MAFNet) -> Path:
+    """Where :meth:`OnnxRuntimeModel.for_model` keeps ``model``'s export (``$MAFNET_CACHE``, default
+    ~/.cache/mafnet_ros): keyed by what the graph bakes in: the weights and every buffer (the
+    preprocessing's non-persistent mean and std too), the config, torch's and this package's
+    versions (the exporter and the model's source), the opset."""
+    from . import __version__
+
+    digest = hashlib.sha1()
+    for part in (torch.__version__, __version__, str(OPSET), json.dumps(model.config.to_dict(), sort_keys=True)):
+        digest.update(part.encode() + b"\0")
+    for k, v in {**dict(model.named_buffers()), **model.state_dict()}.items():
+        digest.update(f"{k}:{v.dtype}:{tuple(v.shape)}".encode())
+        digest.update(v.detach().cpu().contiguous().numpy().tobytes())
+    cache = Path(os.environ.get("MAFNET_CACHE", Path.home() / ".cache" / "mafnet_ros"))
+    return cache / f"mafnet-{model.config.variant}-{digest.hexdigest()[:16]}-opset{OPSET}.onnx"
 
 
 class OnnxRuntimeModel:
-    """An exported MAFNet run by onnxruntime; called like the torch model's (d1, confidence)."""
+    """An exported MAFNet run by onnxruntime; called like the torch model's (d1, confidence).
+
+    Asked for a CUDA device, it warns, and runs, where onnxruntime has no GPU execution provider or
+    the session did not start the first one asked for: the warning names the provider in use
+    (``session.get_providers()[0]``) and what to do. It does not refuse: a node should keep
+    publishing depth rather than stop over a packaging problem, and `mafnet bench` labels such
+    rows "cpu"; whoever must not run on the CPU uses the torch backend, which never falls back."""
 
     def __init__(self, path, device="cpu", num_threads: int = 0):
         import onnxruntime as ort
@@ -85,21 +132,39 @@ class OnnxRuntimeModel:
         if num_threads:
             opts.intra_op_num_threads = int(num_threads)
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        self.path = Path(path)
-        self.session = ort.InferenceSession(str(path), sess_options=opts,
-                                            providers=providers_for(device, engine_cache=self.path.with_suffix(".trt")))
+        self.path, self.device, self.num_threads = Path(path), device, num_threads
+        wanted = providers_for(device, engine_cache=self.path.with_suffix(".trt"))
+        self.session = ort.InferenceSession(str(path), sess_options=opts, providers=wanted)
+        first = wanted[0] if isinstance(wanted[0], str) else wanted[0][0]
+        used = self.session.get_providers()[0]
+        if torch.device(device).type == "cuda" and first not in GPU_PROVIDERS:
+            warnings.warn(f"onnxruntime has no GPU execution provider (available: "
+                          f"{', '.join(ort.get_available_providers())}): the onnxruntime backend runs on "
+                          f"{used}, not on {device}; install onnxruntime-gpu, or use backend torch", stacklevel=2)
+        elif used != first:
+            warnings.warn(f"onnxruntime did not start {first} on {device} (its log says why): the onnxruntime "
+                          f"backend runs on {used}", stacklevel=2)
+
+    def reopened(self) -> "OnnxRuntimeModel":
+        """A new session on the same file (an empty memory arena)."""
+        return type(self)(self.path, self.device, self.num_threads)
 
     @classmethod
     def for_model(cls, model: MAFNet, metadata: dict | None = None, device="cpu", num_threads: int = 0) -> "OnnxRuntimeModel":
-        """Export ``model`` once into the cache (keyed by its weights) and open it."""
-        digest = hashlib.sha1()
-        for k, v in model.state_dict().items():
-            digest.update(k.encode())
-            digest.update(v.detach().cpu().contiguous().numpy().tobytes())
-        cache = Path(os.environ.get("MAFNET_CACHE", Path.home() / ".cache" / "mafnet_ros"))
-        path = cache / f"mafnet-{model.config.variant}-{digest.hexdigest()[:16]}-opset{OPSET}.onnx"
-        if not path.is_file():
-            export_onnx(model, path)
+        """Open ``model``'s export from the cache (:func:`cache_path`); on a miss, or where the cached
+        file does not open (a warning says so), export it first, checked against torch
+        (:data:`TOLERANCE_PX`)."""
+        from onnxruntime.capi.onnxruntime_pybind11_state import (Fail, InvalidArgument, InvalidGraph,
+                                                                 InvalidProtobuf, NoSuchFile)
+
+        path = cache_path(model)
+        if path.is_file():
+            try:
+                return cls(path, device=device, num_threads=num_threads)
+            except (Fail, InvalidArgument, InvalidGraph, InvalidProtobuf, NoSuchFile) as e:
+                warnings.warn(f"the cached ONNX model {path} does not open in onnxruntime ({e}); exporting it again",
+                              stacklevel=2)
+        export_onnx(model, path, tolerance=TOLERANCE_PX)
         return cls(path, device=device, num_threads=num_threads)
 
     def __call__(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -108,9 +173,10 @@ class OnnxRuntimeModel:
 
 
 def check_parity(model: MAFNet, onnx_path, sizes=((256, 512), (320, 480))) -> list[dict]:
-    """Mean / max absolute difference of ONNX Runtime against torch at each size (H, W)."""
+    """Mean / max absolute difference of ONNX Runtime against torch at each size (H, W), both on
+    the CPU (a copy of ``model``: the caller's stays where it is)."""
     ort_model = OnnxRuntimeModel(onnx_path)
-    model = model.eval().cpu()
+    model = copy.deepcopy(model).eval().cpu()
     rows = []
     gen = torch.Generator().manual_seed(0)
     for h, w in sizes:
@@ -126,6 +192,26 @@ def check_parity(model: MAFNet, onnx_path, sizes=((256, 512), (320, 480))) -> li
     return rows
 
 
+def parity_problem(rows: list[dict], tolerance: float = TOLERANCE_PX) -> str | None:
+    """Why :func:`check_parity`'s ``rows`` fail: a mean abs difference above ``tolerance``; or None."""
+    worst = max(rows, key=lambda r: r["mean_abs_px"])
+    if worst["mean_abs_px"] > tolerance:
+        return f"mean |onnx - torch| = {worst['mean_abs_px']:.2e} px > {tolerance} px at {worst['size']}"
+    return None
+
+
+def size_problem(model: MAFNet, height: int, width: int) -> str | None:
+    """Why the exported graph cannot run at height x width (the model's own input check, and the
+    graph's dynamic range), or None."""
+    if not 32 <= min(height, width) <= max(height, width) <= MAX_SIDE:
+        return f"height and width must be between 32 and {MAX_SIDE}, got {height}x{width}"
+    try:
+        model.check_input(*[torch.empty(1, 3, height, width, device="meta")] * 2)
+    except ValueError as e:
+        return str(e)
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="mafnet export", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True, help="ONNX file to write")
@@ -133,16 +219,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--variant", default="mafnet", help="variant of the fresh model used when no weights exist")
     p.add_argument("--height", type=int, default=256)
     p.add_argument("--width", type=int, default=512)
-    p.add_argument("--tolerance", type=float, default=1e-3, help="max mean abs difference in px")
+    p.add_argument("--tolerance", type=float, default=TOLERANCE_PX, help="max mean abs difference in px")
     p.add_argument("--check-sizes", default="256x512,320x480",
                    help="HEIGHTxWIDTH list at which onnxruntime is compared with torch (default %(default)s)")
     args = p.parse_args(argv)
     try:
         sizes = [tuple(int(v) for v in item.lower().split("x")) for item in args.check_sizes.split(",") if item.strip()]
-        if not sizes or any(len(s) != 2 or min(s) < 32 for s in sizes):
+        if not sizes or any(len(s) != 2 for s in sizes):
             raise ValueError
     except ValueError:
-        p.error(f"--check-sizes {args.check_sizes!r}: expected HEIGHTxWIDTH[,HEIGHTxWIDTH...], each at least 32x32")
+        p.error(f"--check-sizes {args.check_sizes!r}: expected HEIGHTxWIDTH[,HEIGHTxWIDTH...]")
     from .checkpoint import CheckpointError, load_checkpoint
     from .inference import default_weights_path
     from .model import MAFNetConfig
@@ -160,18 +246,20 @@ def main(argv: list[str] | None = None) -> int:
     except CheckpointError as exc:
         print(f"mafnet export: {exc}", file=sys.stderr)
         return 1
+    for flag, (h, w) in [("--height/--width", (args.height, args.width))] + [("--check-sizes", s) for s in sizes]:
+        if why := size_problem(model, h, w):
+            p.error(f"{flag} {h}x{w}: {why}")
     t0 = time.perf_counter()
     path = export_onnx(model, args.out, args.height, args.width)
     print(f"exported {path} in {time.perf_counter() - t0:.1f} s (opset {OPSET}, dynamic height and width)")
     rows = check_parity(model, path, sizes)
-    worst = max(r["mean_abs_px"] for r in rows)
     for r in rows:
         print(f"  {r['size']:>9}: mean |onnx - torch| = {r['mean_abs_px']:.2e} px, max {r['max_abs_px']:.2e} px, "
               f"onnxruntime {r['ort_ms']:.0f} ms")
-    if worst > args.tolerance:
-        print(f"mafnet export: parity check FAILED ({worst:.2e} px > {args.tolerance})", file=sys.stderr)
+    if why := parity_problem(rows, args.tolerance):
+        print(f"mafnet export: parity check FAILED ({why})", file=sys.stderr)
         return 1
-    print(f"parity OK (mean abs difference {worst:.2e} px <= {args.tolerance})")
+    print(f"parity OK (mean abs difference {max(r['mean_abs_px'] for r in rows):.2e} px <= {args.tolerance})")
     return 0
 
 

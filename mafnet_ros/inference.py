@@ -36,7 +36,9 @@ class CudaGraphNetwork:
     outputs. What it removes is the per-kernel launch cost of ~300 small kernels, which on a GPU
     is much of a 20 ms frame. ``fn(left, right) -> (d1, confidence)`` must be capturable: no host
     synchronisation and no shape-dependent Python on tensor values (MAFNet's forward has none;
-    autocast runs with ``cache_enabled=False``, as graph capture requires).
+    autocast runs with ``cache_enabled=False``, as graph capture requires). Warm-up and capture run
+    with ``device`` current and on a stream of its own: ``torch.cuda.graph``'s default capture
+    stream is made once per process, on whichever device was current then.
     """
 
     def __init__(self, fn, device: torch.device):
@@ -45,17 +47,18 @@ class CudaGraphNetwork:
         self.fn, self.device, self.graphs = fn, device, {}
 
     def _capture(self, left: torch.Tensor, right: torch.Tensor):
-        static_l, static_r = left.clone(), right.clone()
-        side = torch.cuda.Stream(self.device)
-        side.wait_stream(torch.cuda.current_stream(self.device))
-        with torch.cuda.stream(side):
-            for _ in range(2):
-                self.fn(static_l, static_r)
-        torch.cuda.current_stream(self.device).wait_stream(side)
-        graph = torch.cuda.CUDAGraph()
-        # thread_local: CUDA calls of other threads (a node's callbacks) do not void this capture
-        with torch.cuda.graph(graph, capture_error_mode="thread_local"):
-            outputs = self.fn(static_l, static_r)
+        with torch.cuda.device(self.device):
+            static_l, static_r = left.clone(), right.clone()
+            side = torch.cuda.Stream(self.device)
+            side.wait_stream(torch.cuda.current_stream(self.device))
+            with torch.cuda.stream(side):
+                for _ in range(2):
+                    self.fn(static_l, static_r)
+            torch.cuda.current_stream(self.device).wait_stream(side)
+            graph = torch.cuda.CUDAGraph()
+            # thread_local: CUDA calls of other threads (a node's callbacks) do not void this capture
+            with torch.cuda.graph(graph, stream=side, capture_error_mode="thread_local"):
+                outputs = self.fn(static_l, static_r)
         return graph, static_l, static_r, outputs
 
     def __call__(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -123,6 +126,17 @@ def inductor_compiler_problem(device: torch.device) -> str | None:
                 f"install g++ (Debian/Ubuntu: build-essential) or set CXX")
     except Exception:  # noqa: BLE001 - the private API changed: leave the verdict to torch.compile
         return None
+    return None
+
+
+def precision_problem(device: torch.device, backend: str, precision: str) -> str | None:
+    """Why StereoEstimator cannot run ``backend`` in ``precision`` on ``device``, or None."""
+    if precision not in PRECISIONS:
+        return f"unknown precision {precision!r}: choose one of {tuple(PRECISIONS)}"
+    if precision == "fp16" and device.type != "cuda":
+        return "precision 'fp16' needs a CUDA device; use fp32 (or bf16) on the CPU"
+    if precision != "fp32" and backend != "torch":
+        return f"precision {precision!r} is available with the torch backend only"
     return None
 
 
@@ -216,13 +230,9 @@ class StereoEstimator:
                  torch_compile: bool = False):
         if backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r}: choose one of {BACKENDS}")
-        if precision not in PRECISIONS:
-            raise ValueError(f"unknown precision {precision!r}: choose one of {tuple(PRECISIONS)}")
         self.device = resolve_device(device)
-        if precision == "fp16" and self.device.type != "cuda":
-            raise ValueError("precision 'fp16' needs a CUDA device; use fp32 (or bf16) on the CPU")
-        if precision != "fp32" and backend != "torch":
-            raise ValueError(f"precision {precision!r} is available with the torch backend only")
+        if why := precision_problem(self.device, backend, precision):
+            raise ValueError(why)
         if cuda_graphs and (self.device.type != "cuda" or backend != "torch"):
             raise ValueError("cuda_graphs needs a CUDA device and the torch backend")
         if torch_compile and (backend != "torch" or cuda_graphs):
@@ -285,6 +295,12 @@ class StereoEstimator:
     def providers(self) -> list[str]:
         """The execution providers the onnxruntime session uses ([] for the torch backend)."""
         return self._ort.session.get_providers() if self._ort is not None else []
+
+    def reopen_session(self) -> None:
+        """A new onnxruntime session on the same exported file, with an empty memory arena
+        (`mafnet bench` measures a first run's peak with it); a no-op for the torch backend."""
+        if self._ort is not None:
+            self._ort = self._ort.reopened()
 
     def cpu_threads(self) -> int:
         """The intra-op CPU threads this estimator computes with when called from this thread:

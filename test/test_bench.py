@@ -1,5 +1,6 @@
 """`mafnet bench` runs and its numbers agree with each other (timings themselves are never asserted)."""
 import json
+import os
 
 import pytest
 import torch
@@ -130,3 +131,77 @@ def test_onnxruntime_on_cuda_only_with_a_gpu_provider(monkeypatch):
     assert "onnxruntime" not in bench.backends_for(cuda, "auto") and "torch-cudagraphs" in bench.backends_for(cuda, "auto")
     monkeypatch.setattr(bench, "_ort_on_gpu", lambda providers=None: True)
     assert "onnxruntime" in bench.backends_for(cuda, "auto")
+
+
+@pytest.fixture(scope="module")
+def onnx_report(tmp_path_factory):
+    """onnxruntime's rows at two sizes, the larger first, with precisions it does not run asked for."""
+    out = tmp_path_factory.mktemp("bench_ort")
+    with pytest.MonkeyPatch.context() as m:
+        m.setenv("MAFNET_CACHE", str(out / "cache"))
+        rc = bench.main(["--backends", "onnxruntime", "--precisions", "fp32,bf16", "--variants", "baseline",
+                         "--sizes", "256x512,128x256", "--scales", "1.0", "--runs", "3", "--warmup", "1",
+                         "--no-opencv", "--no-node", "--silent", "--out", str(out)])
+    return rc, out, json.loads((out / "bench.json").read_text()) if rc == 0 else None
+
+
+def test_explicit_precisions_skip_what_a_backend_cannot_run(onnx_report):
+    rc, out, report = onnx_report
+    assert rc == 0
+    assert {r["precision"] for r in report["results"]} == {"fp32"} and len(report["results"]) == 2
+    assert report["skipped"] == ["onnxruntime bf16 on cpu skipped: precision 'bf16' is available with the torch "
+                                 "backend only"]
+    assert "skipped: onnxruntime bf16 on cpu" in (out / "bench.txt").read_text()
+    cpu = torch.device("cpu")
+    assert bench.precisions_for(cpu, "torch", "fp32, fp16") == (
+        ["fp32"], ["torch fp16 on cpu skipped: precision 'fp16' needs a CUDA device; use fp32 (or bf16) on the CPU"])
+    with pytest.raises(ValueError, match="unknown precision"):
+        bench.precisions_for(cpu, "torch", "fp32,int8")
+
+
+def _largest_intermediate_mib(variant: str, height: int, width: int) -> float:
+    """The largest tensor a leaf module of the network outputs at height x width: a lower bound on
+    the memory any runtime needs for one frame."""
+    from mafnet_ros.model import MAFNet, MAFNetConfig
+
+    model, sizes = MAFNet(MAFNetConfig(variant=variant)).eval(), []
+
+    def record(module, inputs, out):
+        sizes.extend(t.numel() * t.element_size() for t in (out if isinstance(out, (tuple, list)) else [out])
+                     if torch.is_tensor(t))
+
+    hooks = [m.register_forward_hook(record) for m in model.modules() if not list(m.children())]
+    x = torch.zeros(1, 3, height, width)
+    with torch.no_grad():
+        model(x, x, aux=True)
+    for h in hooks:
+        h.remove()
+    return max(sizes) / 2**20
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/clear_refs"), reason="the CPU peak needs Linux's clear_refs")
+def test_onnxruntime_rows_measure_the_arena(onnx_report):
+    """onnxruntime's CPU arena keeps its blocks after a session's first run (here: from the larger
+    size before), so steady-state runs alone show ~0 MiB; the row measures a fresh session's first run."""
+    rc, _, report = onnx_report
+    assert rc == 0
+    small = next(r for r in report["results"] if r["size"] == "128x256")
+    assert small["device"] == "cpu" and small["peak_note"] is None
+    assert small["peak_mib"] > _largest_intermediate_mib("baseline", 128, 256)
+
+
+def test_p95_of_few_frames_is_the_max_and_marked():
+    """Fewer than P95_MIN_FRAMES frames: np.percentile's p95 lies between the two largest, so the max is
+    reported and marked; from P95_MIN_FRAMES on, the p95 proper."""
+    times = iter([0.010] * 9 + [0.100])  # a fake timing function: 10 ms frames and one of 100 ms
+    few = bench.frame_stats(bench.timed_runs(lambda: next(times), runs=10, warmup=0, max_seconds=60))
+    assert few["frames"] == 10 and few["p95_is_max"] and few["p95_ms"] == few["max_ms"] == pytest.approx(100.0)
+    enough = bench.frame_stats([0.010] * 19 + [0.100])
+    # linear interpolation at position 0.95 * 19 = 18.05: 10 ms + 0.05 * 90 ms
+    assert not enough["p95_is_max"] and enough["p95_ms"] == pytest.approx(14.5)
+    row = dict(method="OpenCV BM", variant=None, backend="opencv", precision="int16", scale=1.0, size="64x128",
+               network_size=None, **few, peak_mib=None, flops=None, model_median_ms=None, flop_rate=None,
+               matmul_fraction=None)
+    table = bench.format_table({"machine": {"device_name": "cpu", "device": "cpu", "torch_threads": 1}, "matmul": {},
+                                "results": [row], "node_overhead": [], "skipped": []})
+    assert "100.0*" in table and f"fewer than {bench.P95_MIN_FRAMES} frames" in table

@@ -1,13 +1,21 @@
-"""ONNX export: dynamic sizes, parity with torch (mean abs difference < 1e-3 px)."""
+"""ONNX export: dynamic sizes, parity with torch (mean abs difference < 1e-3 px), the first-use cache."""
+import copy
 import re
+import shutil
 import subprocess
 import sys
+import threading
+import warnings
 
 import numpy as np
+import onnxruntime as ort
 import pytest
+import torch
 
+from mafnet_ros import export
 from mafnet_ros.checkpoint import load_checkpoint
-from mafnet_ros.export import check_parity
+from mafnet_ros.export import TOLERANCE_PX, OnnxRuntimeModel, cache_path, check_parity, providers_for
+from mafnet_ros.model import MAFNet, MAFNetConfig
 
 
 @pytest.fixture(scope="module")
@@ -71,17 +79,148 @@ def test_onnxruntime_backend_matches_torch_backend(random_checkpoint, tmp_path, 
 
 def test_tensorrt_keeps_its_engines(monkeypatch, tmp_path):
     """Where onnxruntime has TensorRT, its engines (one per input shape, minutes to build) are cached
-    beside the exported model; CUDA follows, the CPU last; a CPU device asks for the CPU only."""
-    import onnxruntime as ort
-
-    from mafnet_ros.export import providers_for
-
+    beside the exported model; CUDA follows, the CPU last, both GPU providers on the device asked
+    for (cuda:1 must not run on GPU 0); a CPU device asks for the CPU only."""
     monkeypatch.setattr(ort, "get_available_providers", lambda: [
         "TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider"])
-    trt, cuda, cpu = providers_for("cuda", engine_cache=tmp_path / "m.trt")
-    assert trt[0] == "TensorrtExecutionProvider" and trt[1]["trt_engine_cache_enable"] is True
-    assert trt[1]["trt_engine_cache_path"] == str(tmp_path / "m.trt") and (cuda, cpu) == (
-        "CUDAExecutionProvider", "CPUExecutionProvider")
+    trt, cuda, cpu = providers_for("cuda:1", engine_cache=tmp_path / "m.trt")
+    assert trt == ("TensorrtExecutionProvider", {"device_id": 1, "trt_engine_cache_enable": True,
+                                                 "trt_engine_cache_path": str(tmp_path / "m.trt")})
+    assert (cuda, cpu) == (("CUDAExecutionProvider", {"device_id": 1}), "CPUExecutionProvider")
+    if not torch.cuda.is_available():  # "cuda" is torch's current device: 0 here
+        assert providers_for("cuda")[1] == ("CUDAExecutionProvider", {"device_id": 0})
     assert providers_for("cpu", engine_cache=tmp_path) == ["CPUExecutionProvider"]
     monkeypatch.setattr(ort, "get_available_providers", lambda: ["CPUExecutionProvider"])
     assert providers_for("cuda", engine_cache=tmp_path) == ["CPUExecutionProvider"]
+
+
+@pytest.fixture
+def identity_onnx(tmp_path):
+    """A one-node ONNX model: sessions open in milliseconds."""
+    import onnx
+    from onnx import helper
+
+    graph = helper.make_graph([helper.make_node("Identity", ["x"], ["y"])], "identity",
+                              [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [1])],
+                              [helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, [1])])
+    path = tmp_path / "identity.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]), path)
+    return path
+
+
+@pytest.mark.skipif("CUDAExecutionProvider" in ort.get_available_providers(),
+                    reason="this onnxruntime has a real CUDA provider: no silent CPU fallback to provoke")
+@pytest.mark.filterwarnings("ignore:Specified provider")  # onnxruntime's own, about the faked list
+def test_a_cuda_device_on_the_cpu_provider_says_so(monkeypatch, identity_onnx):
+    """Asked for cuda:1, a session that runs on the CPU warns and names the provider in use: when
+    onnxruntime has no GPU provider, and when it lists one that the session did not start."""
+    monkeypatch.setattr(ort, "get_available_providers", lambda: ["CPUExecutionProvider"])
+    with pytest.warns(UserWarning, match="no GPU execution provider .*runs on CPUExecutionProvider, not on cuda:1"):
+        m = OnnxRuntimeModel(identity_onnx, device="cuda:1")
+    assert m.session.get_providers() == ["CPUExecutionProvider"]
+    monkeypatch.setattr(ort, "get_available_providers", lambda: ["CUDAExecutionProvider", "CPUExecutionProvider"])
+    with pytest.warns(UserWarning, match="did not start CUDAExecutionProvider on cuda:1.*runs on CPUExecutionProvider"):
+        OnnxRuntimeModel(identity_onnx, device="cuda:1")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the CPU asked for: nothing to say
+        OnnxRuntimeModel(identity_onnx, device="cpu")
+
+
+def test_the_cache_key_covers_what_the_graph_bakes_in(monkeypatch):
+    """A new torch (exporter), a new mafnet_ros (model source), a non-persistent buffer (the
+    preprocessing's mean, outside the state_dict) or a weight each give another cache file."""
+    import mafnet_ros
+
+    torch.manual_seed(0)
+    model = MAFNet(MAFNetConfig(variant="baseline"))
+    base = cache_path(model)
+    assert cache_path(copy.deepcopy(model)) == base
+    other = []
+    with monkeypatch.context() as m:
+        m.setattr(torch, "__version__", "0.0.1")
+        other.append(cache_path(model))
+    with monkeypatch.context() as m:
+        m.setattr(mafnet_ros, "__version__", "0.0.1")
+        other.append(cache_path(model))
+    assert "mean" not in model.state_dict()
+    changed = copy.deepcopy(model)
+    changed.mean += 1.0
+    other.append(cache_path(changed))
+    changed = copy.deepcopy(model)
+    with torch.no_grad():
+        changed.aggregation.head.bias[0] += 1.0
+    other.append(cache_path(changed))
+    assert len({base, *other}) == 5, other
+
+
+class _ReadyExport:
+    """Stands in for torch.onnx.export's result (the export itself takes ~30 s): ``save`` copies a
+    finished export, then waits at ``barrier`` (if any) until every exporter has written its file."""
+
+    def __init__(self, source, barrier=None):
+        self.source, self.barrier = source, barrier
+
+    def save(self, path):
+        shutil.copyfile(self.source, path)
+        if self.barrier is not None:
+            self.barrier.wait()
+
+
+def test_concurrent_first_use_exports_do_not_collide(onnx_model, tmp_path, monkeypatch):
+    """Two estimators exporting one model at once (two nodes starting): both written before either
+    is published, neither fails, and the cached file opens and matches torch."""
+    model, done = onnx_model
+    monkeypatch.setenv("MAFNET_CACHE", str(tmp_path))
+    both_written = threading.Barrier(2, timeout=120)
+    monkeypatch.setattr(torch.onnx, "export", lambda *a, **kw: _ReadyExport(done, both_written))
+    opened, errors = [], []
+
+    def first_use():
+        try:
+            opened.append(OnnxRuntimeModel.for_model(model))
+        except Exception as e:  # noqa: BLE001 - reported below
+            errors.append(e)
+
+    threads = [threading.Thread(target=first_use) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=300)
+    assert not errors and len(opened) == 2, errors
+    assert [m.path for m in opened] == [cache_path(model)] * 2 and list(tmp_path.iterdir()) == [cache_path(model)]
+    assert check_parity(model, cache_path(model), sizes=((64, 128),))[0]["mean_abs_px"] < TOLERANCE_PX
+
+
+def test_a_cached_file_that_does_not_open_is_exported_again(onnx_model, tmp_path, monkeypatch):
+    model, done = onnx_model
+    monkeypatch.setenv("MAFNET_CACHE", str(tmp_path))
+    path = cache_path(model)
+    path.write_bytes(done.read_bytes()[:4096])  # what a killed export of the old code could leave
+    monkeypatch.setattr(torch.onnx, "export", lambda *a, **kw: _ReadyExport(done))
+    with pytest.warns(UserWarning, match="does not open in onnxruntime.*exporting it again"):
+        OnnxRuntimeModel.for_model(model)
+    assert path.read_bytes() == done.read_bytes()
+
+
+def test_first_use_refuses_to_cache_an_export_unlike_torch(onnx_model, tmp_path, monkeypatch):
+    """An export whose disparity differs from torch's beyond the tolerance is not cached."""
+    model, done = onnx_model
+    monkeypatch.setenv("MAFNET_CACHE", str(tmp_path))
+    other = copy.deepcopy(model)
+    with torch.no_grad():
+        other.aggregation.head.bias[0] += 5.0  # the graph in ``done`` keeps the original weights
+    monkeypatch.setattr(torch.onnx, "export", lambda *a, **kw: _ReadyExport(done))
+    with pytest.raises(RuntimeError, match=r"not cached: mean \|onnx - torch\| = .* px > 0.001 px at 256x512"):
+        OnnxRuntimeModel.for_model(other)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("flags", [["--check-sizes", "300x500"], ["--height", "250"], ["--check-sizes", "64x8192"]])
+def test_export_command_checks_sizes_before_exporting(flags, random_checkpoint, tmp_path, capsys, monkeypatch):
+    """Sizes the graph cannot run at are refused up front (exit 2), by the model's own input check."""
+    monkeypatch.setattr(export, "export_onnx", lambda *a, **kw: pytest.fail("exported before checking the sizes"))
+    with pytest.raises(SystemExit) as exit_:
+        export.main(["--out", str(tmp_path / "x.onnx"), "--checkpoint", str(random_checkpoint), *flags])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and "Traceback" not in err
+    assert re.search(r"must be multiples of 32|between 32 and 4096", err), err

@@ -1,9 +1,11 @@
 """StereoEstimator: padding, mono input, NaN rules, input_scale, errors, predict CLI."""
+import contextlib
+
 import numpy as np
 import pytest
 import torch
 
-from mafnet_ros.inference import InputPadder, StereoEstimator, default_weights_path
+from mafnet_ros.inference import CudaGraphNetwork, InputPadder, StereoEstimator, default_weights_path
 from mafnet_ros.model import MAFNet, MAFNetConfig
 
 
@@ -227,6 +229,64 @@ def test_cuda_graph_replay_matches_eager(precision):
         np.testing.assert_array_equal(np.isnan(a), np.isnan(b))
         np.testing.assert_allclose(a[np.isfinite(a)], b[np.isfinite(b)], atol=1e-3 if precision == "fp32" else 5e-2)
     assert len(graphed._graphs.graphs) == 2
+
+
+def test_cuda_graph_captures_on_its_own_device(monkeypatch):
+    """For cuda:1 while cuda:0 is current, the capture runs with cuda:1 current and on a stream of
+    cuda:1, not on torch.cuda.graph's default capture stream (made once per process, here by an
+    earlier capture on cuda:0). CPU stand-ins for torch.cuda record where the capture happened."""
+    current, captures = ["cuda:0"], []
+
+    class Stream:
+        def __init__(self, device=None):
+            self.device = str(torch.device(device)) if device is not None else current[0]
+
+        def wait_stream(self, other):
+            pass
+
+    @contextlib.contextmanager
+    def device(d):
+        before, current[0] = current[0], str(torch.device(d))
+        try:
+            yield
+        finally:
+            current[0] = before
+
+    default_capture_stream = Stream("cuda:0")
+
+    @contextlib.contextmanager
+    def graph(cuda_graph, pool=None, stream=None, capture_error_mode="global"):
+        captures.append((current[0], (stream or default_capture_stream).device))
+        yield
+
+    class Graph:
+        def replay(self):
+            pass
+
+    for name, fake in {"Stream": Stream, "current_stream": Stream, "stream": lambda s: contextlib.nullcontext(),
+                       "device": device, "graph": graph, "CUDAGraph": Graph}.items():
+        monkeypatch.setattr(torch.cuda, name, fake)
+    net = CudaGraphNetwork(lambda l, r: (l + r,), torch.device("cuda:1"))
+    (out,) = net(torch.ones(1, 1, 2, 2), torch.ones(1, 1, 2, 2))
+    assert captures == [("cuda:1", "cuda:1")] and current == ["cuda:0"]
+    assert torch.equal(out, torch.full((1, 1, 2, 2), 2.0))
+
+
+@pytest.mark.skipif(torch.cuda.device_count() < 2, reason="needs two GPUs")
+def test_cuda_graph_on_the_second_gpu_matches_eager():
+    """cuda:1 with cuda:0 current: the graph is captured and replayed on cuda:1."""
+    model = _model_with_trained_looking_bn("baseline")
+    torch.cuda.set_device(0)
+    eager = StereoEstimator.from_model(model, device="cuda:1")
+    graphed = StereoEstimator.from_model(model, device="cuda:1", cuda_graphs=True)
+    rng = np.random.default_rng(5)
+    for _ in range(2):
+        left = rng.integers(0, 255, (64, 128, 3), dtype=np.uint8)
+        right = np.roll(left, -4, axis=1)
+        a, b = eager.predict(left, right), graphed.predict(left, right)
+        np.testing.assert_array_equal(np.isnan(a), np.isnan(b))
+        np.testing.assert_allclose(a[np.isfinite(a)], b[np.isfinite(b)], atol=1e-3)
+    assert len(graphed._graphs.graphs) == 1 and torch.cuda.current_device() == 0
 
 
 def test_torch_compile_needs_torch_and_a_compiler():
