@@ -30,7 +30,9 @@ import json
 import math
 import os
 import random
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -278,13 +280,14 @@ def set_rng_state(state: dict) -> None:
             torch.cuda.set_rng_state(s, i)
 
 
-def init_distributed() -> tuple[int, int, int]:
-    """(rank, world, local_rank) from torchrun's environment; initialises the process group."""
+def init_distributed(device: str = "auto") -> tuple[int, int, int]:
+    """(rank, world, local_rank) from torchrun's environment; initialises the process group (NCCL on
+    the GPUs, one per local rank; gloo where there are none or ``device`` is cpu)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
         return 0, 1, 0
     rank, local_rank = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
-    backend = "nccl" if torch.cuda.is_available() else "gloo"
+    backend = "nccl" if torch.cuda.is_available() and device != "cpu" else "gloo"
     if backend == "nccl":
         torch.cuda.set_device(local_rank)
     dist.init_process_group(backend=backend)
@@ -310,6 +313,34 @@ RESUME_MAY_CHANGE = frozenset({"out", "init", "workers", "device", "num_threads"
 
 # Consecutive steps with a non-finite gradient after which the run stops (one is skipped, not applied).
 MAX_NONFINITE_STEPS = 20
+
+
+class StopRequest:
+    """SIGINT (Ctrl-C) and SIGTERM (a scheduler's preemption, a session's end) ask the loop to stop
+    after the step in progress, with a checkpoint: the run resumes from that step, not from the last
+    periodic checkpoint. A second signal acts at once (the default handler is back after the first).
+    A signal mid-step never lands in a half-applied optimizer step, as raising KeyboardInterrupt would.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.signum: int | None = None
+        self._previous: dict = {}
+
+    def _handle(self, signum, frame) -> None:
+        self.signum = signum
+        signal.signal(signum, self._previous.get(signum, signal.SIG_DFL))
+
+    def __enter__(self) -> "StopRequest":
+        if threading.current_thread() is threading.main_thread():  # signals reach the main thread only
+            for s in self.SIGNALS:
+                self._previous[s] = signal.signal(s, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, h in self._previous.items():
+            signal.signal(s, h)
 
 
 def check_resume_config(saved: dict, cfg: TrainConfig, path: Path) -> None:
@@ -340,12 +371,13 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
     ``stop_after``: leave (with a checkpoint) once this step is reached, keeping the schedule of
     ``cfg.steps``: for time-boxed sessions that resume later.
     """
-    rank, world, local_rank = init_distributed()
+    rank, world, local_rank = init_distributed(cfg.device)
     if cfg.batch_size % world:
         raise SystemExit(f"batch size {cfg.batch_size} is not divisible by the {world} processes")
     from .inference import resolve_device
 
-    device = torch.device(f"cuda:{local_rank}") if world > 1 and torch.cuda.is_available() else resolve_device(cfg.device)
+    gpu_ranks = world > 1 and torch.cuda.is_available() and cfg.device != "cpu"
+    device = torch.device(f"cuda:{local_rank}") if gpu_ranks else resolve_device(cfg.device)
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
     out = Path(cfg.out)
@@ -441,83 +473,97 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
     prev_wall = float(resumed_meta.get("wall_time_s", 0.0))
     last_validation = dict(resumed_meta.get("validation", {}))
     nonfinite_run = 0
-    for batch in loader:
-        left = batch["left"].to(device, non_blocking=True).contiguous(memory_format=torch.channels_last)
-        right = batch["right"].to(device, non_blocking=True).contiguous(memory_format=torch.channels_last)
-        gt = batch["disparity"].to(device, non_blocking=True)
-        valid = batch["valid"].to(device, non_blocking=True)
-        with torch.autocast(device.type, dtype=amp_dtype, enabled=use_amp or use_bf16):
-            out_ = ddp_model(left, right)
-        loss, terms = mafnet_loss(out_, gt, valid, cfg.max_disparity, cfg.lambda0, cfg.lambda1)
-        opt.zero_grad(set_to_none=True)
-        scaler.scale(loss).backward()
-        scaler.unscale_(opt)
-        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-        # A non-finite gradient (NaN/inf loss) is skipped, not applied: clipping would scale every
-        # gradient by NaN, and the next checkpoint would overwrite last.pt with NaN weights. With fp16
-        # the scaler skips it itself (and lowers the scale). The norm is the all-reduced one under DDP,
-        # so every rank decides alike.
-        if use_scaler or torch.isfinite(grad_norm):
-            scaler.step(opt)
-        if torch.isfinite(grad_norm):
-            nonfinite_run = 0
-        else:
-            nonfinite_run += 1
-            summary["skipped_steps"] = summary.get("skipped_steps", 0) + 1
+    with StopRequest() as stop_request:
+        for batch in loader:
+            left = batch["left"].to(device, non_blocking=True).contiguous(memory_format=torch.channels_last)
+            right = batch["right"].to(device, non_blocking=True).contiguous(memory_format=torch.channels_last)
+            gt = batch["disparity"].to(device, non_blocking=True)
+            valid = batch["valid"].to(device, non_blocking=True)
+            with torch.autocast(device.type, dtype=amp_dtype, enabled=use_amp or use_bf16):
+                out_ = ddp_model(left, right)
+            loss, terms = mafnet_loss(out_, gt, valid, cfg.max_disparity, cfg.lambda0, cfg.lambda1)
+            opt.zero_grad(set_to_none=True)
+            scaler.scale(loss).backward()
+            scaler.unscale_(opt)
+            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            # A non-finite gradient (NaN/inf loss) is skipped, not applied: clipping would scale every
+            # gradient by NaN, and the next checkpoint would overwrite last.pt with NaN weights. With fp16
+            # the scaler skips it itself (and lowers the scale). The norm is the all-reduced one under DDP,
+            # so every rank decides alike.
+            if use_scaler or torch.isfinite(grad_norm):
+                scaler.step(opt)
+            if torch.isfinite(grad_norm):
+                nonfinite_run = 0
+            else:
+                nonfinite_run += 1
+                summary["skipped_steps"] = summary.get("skipped_steps", 0) + 1
+                if rank == 0:
+                    print(f"step {step + 1}: non-finite gradient (loss {float(loss):.3g}), step skipped", file=sys.stderr)
+                if nonfinite_run >= MAX_NONFINITE_STEPS:
+                    raise SystemExit(f"mafnet train: {nonfinite_run} steps in a row with a non-finite gradient: the "
+                                     f"run diverged; {last} holds the last finite weights (lower --lr?)")
+            scaler.update()
+            sched.step()
+            step += 1
+            step_loss = terms["loss"]
+            if world > 1:  # the loss of the global batch: mean over ranks
+                dist.all_reduce(step_loss, op=dist.ReduceOp.SUM)
+                step_loss = step_loss / world
+            losses.append(float(step_loss))
+            summary["wall_time_s"] = prev_wall + time.time() - start_wall
             if rank == 0:
-                print(f"step {step + 1}: non-finite gradient (loss {float(loss):.3g}), step skipped", file=sys.stderr)
-            if nonfinite_run >= MAX_NONFINITE_STEPS:
-                raise SystemExit(f"mafnet train: {nonfinite_run} steps in a row with a non-finite gradient: the "
-                                 f"run diverged; {last} holds the last finite weights (lower --lr?)")
-        scaler.update()
-        sched.step()
-        step += 1
-        step_loss = terms["loss"]
-        if world > 1:  # the loss of the global batch: mean over ranks
-            dist.all_reduce(step_loss, op=dist.ReduceOp.SUM)
-            step_loss = step_loss / world
-        losses.append(float(step_loss))
-        summary["wall_time_s"] = prev_wall + time.time() - start_wall
-        if rank == 0:
-            if bar is not None:
-                bar.update(1)
-            if step % cfg.log_every == 0:
-                now = time.time()
-                speed = (step - n_last) / max(now - t_last, 1e-9)
-                t_last, n_last = now, step
-                mean_loss = float(np.mean(losses[-cfg.log_every:]))
                 if bar is not None:
-                    bar.set_postfix(loss=f"{mean_loss:.3f}", it_s=f"{speed:.2f}", lr=f"{sched.get_last_lr()[0]:.1e}")
-                else:  # --no-progress (logs, nohup): one plain line per log_every steps
-                    print(f"step {step}/{cfg.steps} loss {mean_loss:.3f} {speed:.2f} it/s lr {sched.get_last_lr()[0]:.1e}",
-                          flush=True)
-                if writer:
-                    writer.add_scalar("train/loss", mean_loss, step)
-                    writer.add_scalar("train/loss_d0", float(terms["loss_d0"]), step)
-                    writer.add_scalar("train/loss_d1", float(terms["loss_d1"]), step)
-                    writer.add_scalar("train/lr", sched.get_last_lr()[0], step)
-                    writer.add_scalar("train/grad_norm", float(grad_norm), step)
-                    writer.add_scalar("train/steps_per_s", speed, step)
-            # validation first: the checkpoint of this step carries its numbers
-            if cfg.val_every and (step % cfg.val_every == 0 or step == cfg.steps):
-                res = validate(model, val_sets, cfg.max_disparity)
-                line = {"step": step, **{f"{k}/{m}": v for k, r in res.items() for m, v in r.items()}}
-                last_validation = line
-                with open(out / "val.jsonl", "a") as fh:
-                    fh.write(json.dumps(line) + "\n")
-                if writer:
-                    for k, v in line.items():
-                        if k != "step":
-                            writer.add_scalar(f"val/{k}", v, step)
-                msg = f"step {step}: " + ", ".join(f"{k} {v:.3f}" for k, v in line.items() if k != "step")
-                if bar is not None:
-                    bar.write(msg)
-                else:
-                    print(msg, flush=True)
-            if step % cfg.ckpt_every == 0 or step == end:
-                save(last)
-            if cfg.keep_every and step % cfg.keep_every == 0:
-                save(out / f"step_{step:07d}.pt")
+                    bar.update(1)
+                if step % cfg.log_every == 0:
+                    now = time.time()
+                    speed = (step - n_last) / max(now - t_last, 1e-9)
+                    t_last, n_last = now, step
+                    mean_loss = float(np.mean(losses[-cfg.log_every:]))
+                    if bar is not None:
+                        bar.set_postfix(loss=f"{mean_loss:.3f}", it_s=f"{speed:.2f}", lr=f"{sched.get_last_lr()[0]:.1e}")
+                    else:  # --no-progress (logs, nohup): one plain line per log_every steps
+                        print(f"step {step}/{cfg.steps} loss {mean_loss:.3f} {speed:.2f} it/s lr {sched.get_last_lr()[0]:.1e}",
+                              flush=True)
+                    if writer:
+                        writer.add_scalar("train/loss", mean_loss, step)
+                        writer.add_scalar("train/loss_d0", float(terms["loss_d0"]), step)
+                        writer.add_scalar("train/loss_d1", float(terms["loss_d1"]), step)
+                        writer.add_scalar("train/lr", sched.get_last_lr()[0], step)
+                        writer.add_scalar("train/grad_norm", float(grad_norm), step)
+                        writer.add_scalar("train/steps_per_s", speed, step)
+                # validation first: the checkpoint of this step carries its numbers
+                if cfg.val_every and (step % cfg.val_every == 0 or step == cfg.steps):
+                    res = validate(model, val_sets, cfg.max_disparity)
+                    line = {"step": step, **{f"{k}/{m}": v for k, r in res.items() for m, v in r.items()}}
+                    last_validation = line
+                    with open(out / "val.jsonl", "a") as fh:
+                        fh.write(json.dumps(line) + "\n")
+                    if writer:
+                        for k, v in line.items():
+                            if k != "step":
+                                writer.add_scalar(f"val/{k}", v, step)
+                    msg = f"step {step}: " + ", ".join(f"{k} {v:.3f}" for k, v in line.items() if k != "step")
+                    if bar is not None:
+                        bar.write(msg)
+                    else:
+                        print(msg, flush=True)
+                if step % cfg.ckpt_every == 0 or step == end:
+                    save(last)
+                if cfg.keep_every and step % cfg.keep_every == 0:
+                    save(out / f"step_{step:07d}.pt")
+            stop = stop_request.signum is not None
+            if world > 1:  # every rank stops at the same step (each got the signal, maybe a step apart)
+                flag = torch.tensor([float(stop)], device=device)
+                dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+                stop = bool(flag.item())
+            if stop:
+                if rank == 0:
+                    if not (step % cfg.ckpt_every == 0 or step == end):
+                        save(last)
+                    print(f"stopped by a signal after step {step}: {last} holds it; run the same command "
+                          f"again to resume", file=sys.stderr, flush=True)
+                summary["stopped_by_signal"] = stop_request.signum or signal.SIGTERM  # (another rank's)
+                break
     if bar is not None:
         bar.close()
     if writer:
@@ -585,7 +631,7 @@ def main(argv: list[str] | None = None) -> int:
         printed = {k: v for k, v in summary.items() if k != "losses"}
         printed["first_losses"] = summary.get("losses", [])[:10]
         print(json.dumps(printed))
-    return 0
+    return 128 + int(summary["stopped_by_signal"]) if "stopped_by_signal" in summary else 0  # as the shell says
 
 
 if __name__ == "__main__":

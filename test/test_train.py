@@ -185,6 +185,29 @@ def test_tensorboard_has_one_point_per_step_after_a_resume(tmp_path):
     assert [e.step for e in acc.Scalars("train/loss")] == [1, 2, 3, 4]
 
 
+def test_a_signal_stops_after_the_step_with_a_checkpoint(tmp_path):
+    """Ctrl-C (SIGINT) or SIGTERM: the step in progress finishes, last.pt holds it, the run resumes."""
+    import signal
+
+    args = ["--datasets", "synthetic-mixed", "--synthetic-size", "96", "160", "--crop", "64", "128",
+            "--batch-size", "2", "--workers", "1", "--val-every", "0", "--log-every", "1", "--steps", "500",
+            "--ckpt-every", "100", "--keep-every", "0", "--no-amp", "--no-progress", "--num-threads", "1",
+            "--out", str(tmp_path / "s")]
+    proc = subprocess.Popen([sys.executable, "-m", "mafnet_ros.train", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    for line in proc.stdout:
+        if line.startswith("step 3/"):
+            proc.send_signal(signal.SIGINT)
+            break
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 128 + signal.SIGINT, err[-2000:]
+    step = read_checkpoint(tmp_path / "s" / "last.pt")["step"]
+    assert 3 <= step < 100 and f"stopped by a signal after step {step}" in err
+    assert json.loads(out.strip().splitlines()[-1])["step"] == step
+    resumed = run_cli(args + ["--stop-after", str(step + 2)])
+    assert resumed["step"] == step + 2
+
+
 def run_cli(args, env_extra=None, nproc=None):
     env = {**os.environ, "OMP_NUM_THREADS": "1", **(env_extra or {})}
     cmd = [sys.executable, "-m", "mafnet_ros.train"] if nproc is None else [
