@@ -308,7 +308,7 @@ def make_optimizer(model: torch.nn.Module, cfg: TrainConfig):
 # Every other key shapes the trajectory (the schedule's length and peak, the data, the loss), which an
 # exact resume keeps: a changed one is refused (OneCycleLR would keep its saved length and peak anyway,
 # and raise once a longer run passes the old end).
-RESUME_MAY_CHANGE = frozenset({"out", "init", "workers", "device", "num_threads", "log_every", "val_every",
+RESUME_MAY_CHANGE = frozenset({"out", "init", "root", "workers", "device", "num_threads", "log_every", "val_every",
                                "val_samples", "val_size", "ckpt_every", "keep_every"})
 
 # Consecutive steps with a non-finite gradient after which the run stops (one is skipped, not applied).
@@ -318,8 +318,10 @@ MAX_NONFINITE_STEPS = 20
 class StopRequest:
     """SIGINT (Ctrl-C) and SIGTERM (a scheduler's preemption, a session's end) ask the loop to stop
     after the step in progress, with a checkpoint: the run resumes from that step, not from the last
-    periodic checkpoint. A second signal acts at once (the default handler is back after the first).
-    A signal mid-step never lands in a half-applied optimizer step, as raising KeyboardInterrupt would.
+    periodic checkpoint. A second signal of the same kind acts at once (its previous handler is back
+    after the first). A signal mid-step never lands in a half-applied optimizer step, as raising
+    KeyboardInterrupt would. A signal the process was started to ignore (a background job's SIGINT)
+    stays ignored.
     """
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -335,7 +337,9 @@ class StopRequest:
     def __enter__(self) -> "StopRequest":
         if threading.current_thread() is threading.main_thread():  # signals reach the main thread only
             for s in self.SIGNALS:
-                self._previous[s] = signal.signal(s, self._handle)
+                if signal.getsignal(s) is not signal.SIG_IGN:
+                    # None: a handler not set from Python; the default stands in for it afterwards
+                    self._previous[s] = signal.signal(s, self._handle) or signal.SIG_DFL
         return self
 
     def __exit__(self, *exc) -> None:
@@ -345,7 +349,8 @@ class StopRequest:
 
 def check_resume_config(saved: dict, cfg: TrainConfig, path: Path) -> None:
     """Refuse to resume ``path`` (saved ``train_config``) under a config that changes the trajectory."""
-    now = dataclasses.asdict(cfg)
+    now = json.loads(json.dumps(dataclasses.asdict(cfg)))  # as plain data: a tuple equals its list
+    saved = json.loads(json.dumps(saved))
     changed = {k: (saved[k], now[k]) for k in saved.keys() & now.keys() - RESUME_MAY_CHANGE if saved[k] != now[k]}
     if changed:
         what = ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in sorted(changed.items()))
@@ -479,6 +484,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
             right = batch["right"].to(device, non_blocking=True).contiguous(memory_format=torch.channels_last)
             gt = batch["disparity"].to(device, non_blocking=True)
             valid = batch["valid"].to(device, non_blocking=True)
+            buffers = [b.clone() for b in model.buffers()]  # BatchNorm's running stats, restored if this step is skipped
             with torch.autocast(device.type, dtype=amp_dtype, enabled=use_amp or use_bf16):
                 out_ = ddp_model(left, right)
             loss, terms = mafnet_loss(out_, gt, valid, cfg.max_disparity, cfg.lambda0, cfg.lambda1)
@@ -497,8 +503,12 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
             else:
                 nonfinite_run += 1
                 summary["skipped_steps"] = summary.get("skipped_steps", 0) + 1
-                if rank == 0:
-                    print(f"step {step + 1}: non-finite gradient (loss {float(loss):.3g}), step skipped", file=sys.stderr)
+                with torch.no_grad():  # a NaN forward reached the running stats too
+                    for b, kept in zip(model.buffers(), buffers):
+                        b.copy_(kept)
+                if rank == 0 and not (use_scaler and nonfinite_run == 1):  # fp16: the scaler calibrating
+                    print(f"step {step + 1}: non-finite gradient (loss {float(loss):.3g}), step skipped"
+                          + (f" (loss scale {scaler.get_scale():g})" if use_scaler else ""), file=sys.stderr)
                 if nonfinite_run >= MAX_NONFINITE_STEPS:
                     raise SystemExit(f"mafnet train: {nonfinite_run} steps in a row with a non-finite gradient: the "
                                      f"run diverged; {last} holds the last finite weights (lower --lr?)")

@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -151,21 +152,34 @@ def test_a_non_finite_gradient_is_skipped_not_applied(tmp_path, monkeypatch):
     import mafnet_ros.train as tr
 
     torch.set_num_threads(1)
-    real, calls, bad = tr.mafnet_loss, [], {2}
+    real, calls, bad = tr.mafnet_loss, [], set(range(1, 100))
 
     def loss_with_nan(*a, **k):
         calls.append(1)
         loss, terms = real(*a, **k)
         return (loss * float("nan"), terms) if len(calls) in bad else (loss, terms)
 
-    monkeypatch.setattr(tr, "mafnet_loss", loss_with_nan)
+    # a NaN pixel in step 2's batch: the forward's NaN reaches BatchNorm's running stats, the loss,
+    # the gradient; the step is skipped and the stats restored
+    from mafnet_ros.data import TrainingSet
+
+    item, fetched = TrainingSet.__getitem__, []
+
+    def nan_in_step_2(self, key):
+        fetched.append(key)
+        sample = item(self, key)
+        if len(fetched) in (3, 4):  # batch 2, no workers
+            sample["left"][0, 0, 0] = float("nan")
+        return sample
+
+    monkeypatch.setattr(TrainingSet, "__getitem__", nan_in_step_2)
     summary = train(TrainConfig(out=str(tmp_path / "n"), steps=3, **TINY), progress=False)
     assert summary["step"] == 3 and summary["skipped_steps"] == 1
     state = read_checkpoint(tmp_path / "n" / "last.pt")["state_dict"]
     assert all(torch.isfinite(v).all() for v in state.values() if v.is_floating_point())
+    monkeypatch.setattr(TrainingSet, "__getitem__", item)
+    monkeypatch.setattr(tr, "mafnet_loss", loss_with_nan)
     # a run that keeps producing them stops, its last checkpoint intact
-    calls.clear()
-    bad.update(range(1, 100))
     monkeypatch.setattr(tr, "MAX_NONFINITE_STEPS", 2)
     with pytest.raises(SystemExit, match="2 steps in a row"):
         train(TrainConfig(out=str(tmp_path / "d"), steps=5, **TINY), progress=False)
@@ -179,6 +193,7 @@ def test_tensorboard_has_one_point_per_step_after_a_resume(tmp_path):
     cfg = TrainConfig(out=str(tmp_path / "t"), steps=4, **{**TINY, "keep_every": 2})
     train(cfg, progress=False)
     shutil.copy(tmp_path / "t" / "step_0000002.pt", tmp_path / "t" / "last.pt")  # killed after step 2's save
+    time.sleep(1.1)  # event files sort by their second: the resumed run's must come after
     train(cfg, progress=False)
     acc = event_accumulator.EventAccumulator(str(tmp_path / "t" / "tb"))
     acc.Reload()
