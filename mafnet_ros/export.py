@@ -56,6 +56,12 @@ def export_onnx(model: MAFNet, path, height: int = 256, width: int = 512, tolera
     h32 = torch.export.Dim("h32", min=1, max=MAX_SIDE // 32)
     w32 = torch.export.Dim("w32", min=1, max=MAX_SIDE // 32)
     shape = {2: 32 * h32, 3: 32 * w32}
+    for stale in path.parent.glob(f"{path.name}.*.tmp"):  # left by an export killed over an hour ago
+        try:
+            if time.time() - stale.stat().st_mtime > 3600:
+                stale.unlink()
+        except OSError:
+            pass
     tmp = path.with_name(f"{path.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp")
     try:
         with torch.no_grad():
@@ -141,7 +147,8 @@ class OnnxRuntimeModel:
             warnings.warn(f"onnxruntime has no GPU execution provider (available: "
                           f"{', '.join(ort.get_available_providers())}): the onnxruntime backend runs on "
                           f"{used}, not on {device}; install onnxruntime-gpu, or use backend torch", stacklevel=2)
-        elif used != first:
+        elif used not in GPU_PROVIDERS and torch.device(device).type == "cuda":
+            # (TensorRT listed but not installed, CUDA in use: onnxruntime's own log says so; no warning)
             warnings.warn(f"onnxruntime did not start {first} on {device} (its log says why): the onnxruntime "
                           f"backend runs on {used}", stacklevel=2)
 
@@ -154,14 +161,14 @@ class OnnxRuntimeModel:
         """Open ``model``'s export from the cache (:func:`cache_path`); on a miss, or where the cached
         file does not open (a warning says so), export it first, checked against torch
         (:data:`TOLERANCE_PX`)."""
-        from onnxruntime.capi.onnxruntime_pybind11_state import (Fail, InvalidArgument, InvalidGraph,
-                                                                 InvalidProtobuf, NoSuchFile)
+        # the file's own errors only: a provider that fails to start (Fail) is no reason to export again
+        from onnxruntime.capi.onnxruntime_pybind11_state import InvalidGraph, InvalidProtobuf, NoSuchFile
 
         path = cache_path(model)
         if path.is_file():
             try:
                 return cls(path, device=device, num_threads=num_threads)
-            except (Fail, InvalidArgument, InvalidGraph, InvalidProtobuf, NoSuchFile) as e:
+            except (InvalidGraph, InvalidProtobuf, NoSuchFile) as e:
                 warnings.warn(f"the cached ONNX model {path} does not open in onnxruntime ({e}); exporting it again",
                               stacklevel=2)
         export_onnx(model, path, tolerance=TOLERANCE_PX)

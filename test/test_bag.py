@@ -584,3 +584,12 @@ def test_metadata_has_no_yaml_aliases(tmp_path):
     topics = BagReader(tmp_path / "bag").topics
     assert topics["/a"].offered_qos_profiles == (shared,)
     assert topics["/b"].offered_qos_profiles == (shared, shared)
+
+
+def test_a_qos_policy_rclpy_lacks_is_kept_as_recorded(capsys):
+    """Foxy-era bags may hold liveliness 2 (MANUAL_BY_NODE, since removed): copied, with a warning."""
+    from mafnet_ros.ros.bag import qos_to_dict
+
+    assert qos_to_dict({"reliability": 1, "liveliness": 2, "depth": 5}) == {
+        "reliability": "reliable", "liveliness": 2, "depth": 5}
+    assert "LivelinessPolicy 2" in capsys.readouterr().err

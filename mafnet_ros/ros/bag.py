@@ -209,8 +209,15 @@ def qos_to_dict(profile) -> dict:
         from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, ReliabilityPolicy
         policies = {"history": HistoryPolicy, "reliability": ReliabilityPolicy,
                     "durability": DurabilityPolicy, "liveliness": LivelinessPolicy}
-        return {k: _policy(policies[k], v).name.lower() if k in policies else v
-                for k, v in profile.items()}
+
+        def named(key, value):
+            try:
+                return _policy(policies[key], value).name.lower()
+            except BagError as err:  # kept as recorded (a policy rclpy no longer has: Foxy's manual_by_node)
+                print(f"warning: {err}: written as recorded", file=sys.stderr)
+                return value
+
+        return {k: named(k, v) if k in policies else v for k, v in profile.items()}
     return {
         "history": profile.history.name.lower(),
         "depth": int(profile.depth),

@@ -33,7 +33,7 @@ Choices:
   (``rclpy.spin``'s single-threaded executor), in the node's default mutually exclusive
   callback group with the image subscriptions and timers. Deciding success by loading there
   would stop image intake, /diagnostics and every other parameter request for the whole load:
-  0.2 s for a 15 MB checkpoint on the CPU and about 30 s for the first ONNX export (measured on
+  0.2 s for a 15 MB checkpoint on the CPU and about 30 s for the first ONNX export and its check (measured on
   a busy 2-core machine), plus the CUDA context's start-up on a GPU. So the set answers what
   can be checked without loading, and a load failure is reported after it.
 - Bad input never stops the node: each kind gets its own throttled log line saying what to fix.
