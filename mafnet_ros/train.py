@@ -415,6 +415,12 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
                                for k, v in strip_wrapper_prefixes(payload["state_dict"]).items()})
         if rank == 0:
             print(f"initialised from {cfg.init}", file=sys.stderr)
+    if world > 1:  # every rank resumes from the same step: one run directory, shared by the nodes
+        steps = [None] * world
+        dist.all_gather_object(steps, step)
+        if len(set(steps)) > 1:
+            raise SystemExit(f"mafnet train: the ranks found different checkpoints in {out} (steps {steps}): "
+                             f"give every node the same --out on a shared filesystem")
     if cfg.sync_bn and device.type == "cuda" and world > 1:
         model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
     ddp_model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[local_rank] if device.type == "cuda" else None) if world > 1 else model
