@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# Judge a finished training stage against the shipped weights (issue 3), ~8 min on 2 cores:
+#   bash notes/weights/judge.sh RUN STAGE VERSION "COMMAND"   e.g.
+#   bash notes/weights/judge.sh /work/runs/stage10 10 0.9 "mafnet train --preset synthetic-cpu --init <v0.8> --seed 9 --lr 2e-4 --cpu-bf16 --steps 8000 --val-every 500"
+# Writes the candidate /tmp/judge/cand.pt and `mafnet eval` of candidate (with OpenCV) and shipped
+# weights on the three sets the model card reports, plus the real scene --dense; compare
+# /tmp/judge/cand/*/results.md with /tmp/judge/shipped/*/results.md. If better on the synthetic
+# sets: .venv/bin/python notes/weights/ship.py RUN mafnet_ros/weights/mafnet.pt STAGE VERSION "COMMAND" /tmp/judge/cand
+# then the model card, README "Accuracy today", notes/eval/*.{md,json}.
+set -eu
+RUN=$1 STAGE=$2 VERSION=$3 COMMAND=$4
+PY=.venv/bin/python
+J=/tmp/judge
+rm -rf $J && mkdir -p $J
+$PY notes/weights/ship.py "$RUN" $J/cand.pt "$STAGE" "$VERSION" "$COMMAND"
+cp mafnet_ros/weights/mafnet.pt $J/shipped.pt
+for n in synthetic-photo synthetic-layered real-motorcycle; do
+  $PY -m mafnet_ros.cli eval --dataset $n --checkpoint $J/cand.pt --out $J/cand/$n
+  $PY -m mafnet_ros.cli eval --dataset $n --checkpoint $J/shipped.pt --out $J/shipped/$n --baselines none
+done
+$PY -m mafnet_ros.cli eval --dataset real-motorcycle --checkpoint $J/cand.pt --dense --baselines none --out $J/cand/real-dense
+echo "judged: /tmp/judge/cand vs /tmp/judge/shipped"
