@@ -521,10 +521,12 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
             scaler.update()
             sched.step()
             step += 1
-            step_loss = terms["loss"]
-            if world > 1:  # the loss of the global batch: mean over ranks
-                dist.all_reduce(step_loss, op=dist.ReduceOp.SUM)
-                step_loss = step_loss / world
+            step_loss, stop = terms["loss"], stop_request.signum is not None
+            if world > 1:  # one all-reduce: the global batch's loss (mean over ranks), and whether any
+                # rank got a stop signal (each gets it, maybe a step apart): all stop at the same step
+                both = torch.stack([step_loss.detach().float(), torch.tensor(float(stop), device=step_loss.device)])
+                dist.all_reduce(both, op=dist.ReduceOp.SUM)
+                step_loss, stop = both[0] / world, bool(both[1] > 0)
             losses.append(float(step_loss))
             summary["wall_time_s"] = prev_wall + time.time() - start_wall
             if rank == 0:
@@ -567,11 +569,6 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
                     save(last)
                 if cfg.keep_every and step % cfg.keep_every == 0:
                     save(out / f"step_{step:07d}.pt")
-            stop = stop_request.signum is not None
-            if world > 1:  # every rank stops at the same step (each got the signal, maybe a step apart)
-                flag = torch.tensor([float(stop)], device=device)
-                dist.all_reduce(flag, op=dist.ReduceOp.MAX)
-                stop = bool(flag.item())
             if stop:
                 if rank == 0:
                     if not (step % cfg.ckpt_every == 0 or step == end):
