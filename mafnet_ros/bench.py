@@ -2,8 +2,8 @@
 
 For every variant x backend x precision x input_scale x size it times ``StereoEstimator.predict``
 end to end (summarised by ``mafnet_ros.metrics.latency_stats``, as the node and replay do) (numpy in, NaN-marked disparity out) and, inside it, the network alone
-(``StereoEstimator.last_network_s``); a p95 of fewer than :data:`P95_MIN_FRAMES` frames is the
-max, and labelled so (:func:`frame_stats`). The network's FLOPs per frame are counted once per network
+(``StereoEstimator.last_network_s``); a p95 of fewer than ``metrics.P95_MIN_FRAMES`` frames is the
+max, and labelled so. The network's FLOPs per frame are counted once per network
 input size with ``torch.utils.flop_counter.FlopCounterMode`` on the torch model; the achieved
 rate (FLOPs / median network time) is set beside a dense matrix product measured on the same
 device in the same run (``torch.mm`` of 2048 x 2048, best of several), which is what "how far from
@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from .memory import release_free_heap
-from .metrics import latency_stats
+from .metrics import P95_MIN_FRAMES, latency_stats
 
 DEFAULT_SIZES = "256x512,384x1248,480x640,720x1280"
 QUICK = {"sizes": "64x128", "variants": "baseline", "backends": "torch", "scales": "1.0,0.5", "runs": 3, "warmup": 1,
@@ -40,11 +40,9 @@ QUICK = {"sizes": "64x128", "variants": "baseline", "backends": "torch", "scales
 TARGET_SIZE = "384x1248"
 MATMUL_N = 2048  # on a CPU; a GPU needs far larger products to be busy (MATMUL_N_CUDA)
 MATMUL_N_CUDA = 8192
-# Fewer frames than this give no p95: np.percentile's lies between the two largest, i.e. is the max.
-# Not a higher --runs default instead: at 720x1280 a 2-core CPU frame takes ~1.7 s, so the 15 s cap
-# still stops there at ~9 frames, while every faster configuration of the default run would take
-# twice as long.
-P95_MIN_FRAMES = 20
+# p95 from fewer than P95_MIN_FRAMES frames is the max (metrics.latency_stats). Not a higher --runs
+# default instead: at 720x1280 a 2-core CPU frame takes ~1.7 s, so the 15 s cap still stops there at
+# ~9 frames, while every faster configuration of the default run would take twice as long.
 # bench backend -> (StereoEstimator backend, cuda_graphs, torch_compile)
 BENCH_BACKENDS = {"torch": ("torch", False, False), "onnxruntime": ("onnxruntime", False, False),
                   "torch-compile": ("torch", False, True), "torch-cudagraphs": ("torch", True, False)}
@@ -172,16 +170,6 @@ def timed_runs(fn, runs: int, warmup: int, max_seconds: float, min_runs: int = 3
         if i + 1 >= min_runs and time.perf_counter() - t_start > max_seconds:
             break
     return out
-
-
-def frame_stats(seconds) -> dict:
-    """``latency_stats`` of per-frame times, where fewer than :data:`P95_MIN_FRAMES` frames report
-    the max as ``p95_ms``, with ``p95_is_max`` True (the table marks it)."""
-    stats = latency_stats(seconds)
-    stats["p95_is_max"] = 0 < stats["frames"] < P95_MIN_FRAMES
-    if stats["p95_is_max"]:
-        stats["p95_ms"] = stats["max_ms"]
-    return stats
 
 
 # ------------------------------------------------------------------------------------------------
@@ -367,7 +355,7 @@ def run(args, save=None) -> dict:
                 times = timed_runs(lambda: _timed(baseline.predict, left, right), args.runs, args.warmup, args.max_seconds)
             report["results"].append({"method": baseline.name, "variant": None, "backend": "opencv",
                                       "precision": "int16", "device": "cpu", "scale": 1.0, "size": f"{h}x{w}",
-                                      "network_size": None, **frame_stats(times), "peak_mib": mem.peak_mib,
+                                      "network_size": None, **latency_stats(times), "peak_mib": mem.peak_mib,
                                       "flops": None, "model_median_ms": None, "flop_rate": None,
                                       "matmul_fraction": None})
             save(report)
@@ -415,8 +403,8 @@ def run(args, save=None) -> dict:
                         with mem if not ort_on_cuda else contextlib.nullcontext():
                             samples = timed_runs(frame, args.runs, args.warmup, args.max_seconds)
                         peak = max((p for p in (mem.peak_mib, first_mem.peak_mib) if p is not None), default=None)
-                        lat = frame_stats(s[0] for s in samples)
-                        net = frame_stats(s[1] for s in samples)
+                        lat = latency_stats(s[0] for s in samples)
+                        net = latency_stats(s[1] for s in samples)
                         rate = flops / (net["median_ms"] / 1e3)
                         report["results"].append({
                             "method": f"MAFNet {variant}", "variant": variant, "backend": backend,

@@ -243,14 +243,21 @@ def aggregate(
     return out
 
 
+# Fewer frames than this give no p95: np.percentile's lies between the two largest, i.e. is the max.
+P95_MIN_FRAMES = 20
+
+
 def latency_stats(seconds) -> dict:
     """Per-frame times (s) -> frames, mean / median / p90 / p95 / max (ms) and throughput (Hz).
 
     The one summary of latencies that the node's diagnostics, `mafnet replay` and `mafnet bench` show.
+    With fewer than :data:`P95_MIN_FRAMES` frames ``p95_ms`` is the max, and ``p95_is_max`` says so.
     """
     ms = np.asarray(list(seconds), dtype=np.float64) * 1e3
     if ms.size == 0:
         return {"frames": 0}
+    few = ms.size < P95_MIN_FRAMES
     return {"frames": int(ms.size), "mean_ms": float(ms.mean()), "median_ms": float(np.median(ms)),
-            "p90_ms": float(np.percentile(ms, 90)), "p95_ms": float(np.percentile(ms, 95)), "max_ms": float(ms.max()),
+            "p90_ms": float(np.percentile(ms, 90)), "p95_ms": float(ms.max() if few else np.percentile(ms, 95)),
+            "p95_is_max": bool(few), "max_ms": float(ms.max()),
             "fps": float(1e3 / ms.mean()) if ms.mean() > 0 else float("inf")}

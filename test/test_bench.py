@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from mafnet_ros import bench
+from mafnet_ros.metrics import latency_stats
 
 
 @pytest.fixture(scope="module")
@@ -194,9 +195,9 @@ def test_p95_of_few_frames_is_the_max_and_marked():
     """Fewer than P95_MIN_FRAMES frames: np.percentile's p95 lies between the two largest, so the max is
     reported and marked; from P95_MIN_FRAMES on, the p95 proper."""
     times = iter([0.010] * 9 + [0.100])  # a fake timing function: 10 ms frames and one of 100 ms
-    few = bench.frame_stats(bench.timed_runs(lambda: next(times), runs=10, warmup=0, max_seconds=60))
+    few = latency_stats(bench.timed_runs(lambda: next(times), runs=10, warmup=0, max_seconds=60))
     assert few["frames"] == 10 and few["p95_is_max"] and few["p95_ms"] == few["max_ms"] == pytest.approx(100.0)
-    enough = bench.frame_stats([0.010] * 19 + [0.100])
+    enough = latency_stats([0.010] * 19 + [0.100])
     # linear interpolation at position 0.95 * 19 = 18.05: 10 ms + 0.05 * 90 ms
     assert not enough["p95_is_max"] and enough["p95_ms"] == pytest.approx(14.5)
     row = dict(method="OpenCV BM", variant=None, backend="opencv", precision="int16", scale=1.0, size="64x128",
