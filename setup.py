@@ -41,7 +41,7 @@ setup(
             "mcap-ros2-support",
         ],
     },
-    zip_safe=True,
+    zip_safe=False,  # the weights and training photos are opened by file path (str(importlib.resources.files(...)))
     maintainer="mafnet_ros maintainers",
     maintainer_email="maintainers@mafnet-ros.invalid",
     description="MAFNet stereo disparity and depth for ROS 2",

@@ -311,12 +311,8 @@ def replay(args) -> dict:
     """Run the replay; returns the report dict (also written to OUT.report/report.json)."""
     from mafnet_ros.checkpoint import CheckpointError
     from mafnet_ros.inference import StereoEstimator
-    from mafnet_ros.metrics import aggregate, disparity_metrics, latency_stats
 
-    from ..geometry import StereoGeometry
-    from .conversions import to_rgb8
-    from .pipeline import InputError, PipelineSettings, StereoPipeline, camera_from_info
-    from .sync import ApproximateTimeSynchronizer, ExactTimeSynchronizer, header_stamp_ns
+    from .pipeline import PipelineSettings, StereoPipeline
 
     reader = BagReader(args.bag)
     stereo = find_stereo_topics(reader.topics, args.namespace, args.transport,
@@ -359,44 +355,6 @@ def replay(args) -> dict:
     if settings.publish_confidence:
         outputs["confidence"] = ("confidence", IMAGE)
     expected = min(reader.topics[stereo.inputs[0]].message_count, args.max_frames or math.inf)
-    frames: list = []  # synchronised frames handed over by the synchroniser callback
-    log_times: dict[int, int] = {}  # left image stamp -> its log time
-
-    def on_frame(left, right, left_info, right_info):
-        frames.append((left, right, left_info, right_info))
-
-    if args.approximate_sync:
-        sync = ApproximateTimeSynchronizer(4, args.queue_size, on_frame, max_interval=args.sync_tolerance)
-    else:
-        sync = ExactTimeSynchronizer(4, args.queue_size, on_frame)
-    index = {name: i for i, name in enumerate(stereo.inputs)}
-    gts: dict[int, object] = {}  # stamp -> gt message, waiting for its frame
-    waiting: dict[int, dict] = {}  # stamp -> frame record, waiting for its gt
-    per_frame: list[dict] = []
-    scored: list[dict] = []
-    problems: dict[str, str] = {}
-    failed = 0
-    undecodable = 0
-
-    def score(record: dict, gt_msg) -> None:
-        gt, valid = gt_disparity(gt_msg, record["_cx"])
-        pred = record["_pred"]
-        if gt.shape != pred.shape:
-            problems["gt_size"] = (f"ground truth is {gt.shape[0]}x{gt.shape[1]}, the images "
-                                   f"{pred.shape[0]}x{pred.shape[1]} (HxW): frames not scored")
-            return
-        m = disparity_metrics(pred, gt, valid)
-        record["metrics"] = m
-        scored.append(m)
-        record["_gt"] = gt
-
-    progress = None
-    if not args.no_progress:
-        from tqdm import tqdm
-        progress = tqdm(total=int(expected), unit="frame", desc="replay", file=sys.stderr)
-    topics = stereo.inputs + ([gt_topic] if gt_topic else [])
-    done = interrupted = False
-    stamps: list[set] = [set() for _ in stereo.inputs]  # the first stamps per input: why nothing synchronised
     try:
         report_dir.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -405,85 +363,24 @@ def replay(args) -> dict:
         (report_dir / name).unlink(missing_ok=True)
     previews = Previews(report_dir, int(expected), _frame_rate(reader, stereo.inputs[0]))
     writer = BagWriter(out, overwrite=args.overwrite)
+    progress = None
+    if not args.no_progress:
+        from tqdm import tqdm
+        progress = tqdm(total=int(expected), unit="frame", desc="replay", file=sys.stderr)
+    run = _FrameLoop(args, stereo, gt_topic, pipeline, outputs, writer, previews, progress)
     t_start = time.perf_counter()
-    finishing = False  # True once the held block below closes the bag and writes the report
+    interrupted = finishing = False  # finishing: the held block below closes the bag and writes the report
     try:  # from here on, an interrupt (Ctrl-C, SIGTERM) still closes the bag and writes the report
         try:
             for _, (name, type_name) in outputs.items():
                 writer.add_topic(stereo.output(name), type_name, [qos_to_dict(OUTPUT_QOS)])
             if args.include_input:
-                for name in topics:
+                for name in run.topics:
                     t = reader.topics[name]
                     writer.add_topic(name, t.type, t.offered_qos_profiles, t.serialization_format)
-            for m in reader.messages(topics):
-                try:
-                    m.msg
-                except BagError as err:  # a damaged message: skip it, as the reader skips chunks
-                    undecodable += 1
-                    problems["undecodable"] = (f"{undecodable} input messages could not be "
-                                               f"deserialised and were skipped; the first: {err}")
-                    continue
-                if done and m.topic != gt_topic:  # --max-frames reached: only awaited ground truth still counts
-                    if not waiting:
-                        break
-                    continue
-                if args.include_input:
-                    writer.write(m.topic, m.data, m.log_time, m.publish_time, m.sequence)
-                if m.topic == gt_topic:
-                    stamp = header_stamp_ns(m.msg)
-                    if stamp in waiting:
-                        record = waiting.pop(stamp)
-                        score(record, m.msg)
-                        _finish(record, previews)
-                    else:
-                        gts[stamp] = m.msg
-                    continue
-                if m.topic == stereo.inputs[0]:
-                    log_times[header_stamp_ns(m.msg)] = m.log_time
-                if len(stamps[index[m.topic]]) < 200:
-                    stamps[index[m.topic]].add(header_stamp_ns(m.msg))
-                sync.add(index[m.topic], m.msg)
-                while frames and not done:
-                    left, right, left_info, right_info = frames.pop(0)
-                    stamp = header_stamp_ns(left)
-                    log_time = log_times.pop(stamp, m.log_time)
-                    for old in [s for s in log_times if s < stamp]:
-                        del log_times[old]
-                    try:
-                        result = pipeline.process(left, right, left_info, right_info)
-                    except InputError as err:
-                        failed += 1
-                        problems[err.key] = str(err)
-                        continue
-                    for key, why in result.problems:
-                        problems[key] = why
-                    for key, (name, _) in outputs.items():
-                        msg = getattr(result, key)
-                        if msg is not None:
-                            writer.write(stereo.output(name), msg, log_time)
-                    geom = StereoGeometry(camera_from_info(left_info), camera_from_info(right_info))
-                    record = {"index": len(per_frame), "stamp_ns": stamp, "log_time_ns": log_time,
-                              "latency_ms": 1e3 * result.total_s, "inference_ms": 1e3 * result.inference_s,
-                              "valid_pixels": result.valid_pixels, "pixels": result.pixels,
-                              "_cx": geom.cx_offset,
-                              "_pred": predicted_disparity(result.disparity, geom.cx_offset),
-                              "_left": to_rgb8(left)}
-                    per_frame.append(record)
-                    if gt_topic is None:
-                        _finish(record, previews)
-                    elif stamp in gts:
-                        score(record, gts.pop(stamp))
-                        _finish(record, previews)
-                    else:
-                        waiting[stamp] = record
-                    for old in [s for s in gts if s < stamp - GT_WINDOW_NS]:
-                        del gts[old]
-                    for old in [s for s in waiting if s < stamp - GT_WINDOW_NS]:
-                        _finish(waiting.pop(old), previews)
-                    if progress is not None:
-                        progress.update(1)
-                    if args.max_frames and len(per_frame) >= args.max_frames:
-                        done = True
+            for m in reader.messages(run.topics):
+                if not run.feed(m):
+                    break
         except KeyboardInterrupt:  # Ctrl-C (or SIGTERM, see main): keep what was replayed, report it
             interrupted = True
         # From here on a signal is held until the output bag is closed and the report written (one
@@ -491,8 +388,7 @@ def replay(args) -> dict:
         with HeldSignals(interrupted) as held:
             finishing = True
             try:
-                while waiting:  # frames whose ground truth never came
-                    _finish(waiting.popitem()[1], previews)
+                run.flush()
             finally:
                 writer.close()
                 if progress is not None:
@@ -500,29 +396,8 @@ def replay(args) -> dict:
             wall_s = time.perf_counter() - t_start
             preview_files = previews.close()
             interrupted = interrupted or held.signum is not None
-
-            unscored = sum(1 for r in per_frame if "metrics" not in r) if gt_topic else 0
-            if not per_frame and not interrupted and all(stamps[:2]) and not failed:
-                problems["no_sync"] = no_sync_reason(dict(zip(INPUT_NAMES, stamps)), args.approximate_sync,
-                                                     args.sync_tolerance)
-            report = {
-                "bag": str(args.bag), "output_bag": str(out), "namespace": stereo.namespace,
-                "transport": stereo.transport, "input_topics": stereo.inputs, "gt_topic": gt_topic,
-                "output_topics": [stereo.output(n) for n, _ in outputs.values()],
-                "model": {"checkpoint": str(estimator.metadata.get("path", args.checkpoint)),
-                          "device": str(estimator.device), "backend": estimator.backend,
-                          "input_scale": args.input_scale,
-                          "confidence_threshold": args.confidence_threshold},
-                "frames": len(per_frame), "frames_failed": failed, "messages_skipped": undecodable,
-                "bag_damage": [str(r) for r in reader.recoveries],
-                "sync_dropped": sync.dropped, "frames_without_gt": unscored,
-                "metrics": aggregate(scored) if scored else None,
-                "latency": {"total": latency_stats([r["latency_ms"] / 1e3 for r in per_frame]),
-                            "inference": latency_stats([r["inference_ms"] / 1e3 for r in per_frame])},
-                "wall_s": wall_s, "interrupted": interrupted, "problems": problems,
-                "per_frame": [{k: v for k, v in r.items() if not k.startswith("_")} for r in per_frame],
-                "previews": [str(p) for p in preview_files],
-            }
+            report = run.report(reader, estimator, wall_s, interrupted)
+            report["previews"] = [str(p) for p in preview_files]
             (report_dir / "report.json").write_text(json.dumps(report, indent=2, default=_json_default))
     finally:
         if not finishing:  # an error mid-replay (a ground truth of the wrong encoding, a full disk) or a
@@ -535,6 +410,166 @@ def replay(args) -> dict:
     report["interrupted"] = interrupted or held.signum is not None  # one held while finishing: exit 130 too
     report["report_dir"] = str(report_dir)
     return report
+
+
+class _FrameLoop:
+    """One replay's streaming state, fed the bag's messages in log-time order (:meth:`feed`): the
+    synchroniser, each frame through the pipeline and its outputs into the output bag, frames and
+    ground truth waiting up to GT_WINDOW_NS for each other, the per-frame records and the problems
+    seen. :meth:`flush` ends the frames whose ground truth never came; :meth:`report` is the report."""
+
+    def __init__(self, args, stereo: StereoTopics, gt_topic: str | None, pipeline, outputs: dict,
+                 writer: BagWriter, previews: Previews, progress):
+        from .sync import ApproximateTimeSynchronizer, ExactTimeSynchronizer
+
+        self.args, self.stereo, self.gt_topic, self.pipeline = args, stereo, gt_topic, pipeline
+        self.outputs, self.writer, self.previews, self.progress = outputs, writer, previews, progress
+        self.topics = stereo.inputs + ([gt_topic] if gt_topic else [])
+        self.index = {name: i for i, name in enumerate(stereo.inputs)}
+        self.frames: list = []  # synchronised frames handed over by the synchroniser callback
+        if args.approximate_sync:
+            self.sync = ApproximateTimeSynchronizer(4, args.queue_size, self._on_frame,
+                                                    max_interval=args.sync_tolerance)
+        else:
+            self.sync = ExactTimeSynchronizer(4, args.queue_size, self._on_frame)
+        self.log_times: dict[int, int] = {}  # left image stamp -> its log time
+        self.stamps: list[set] = [set() for _ in stereo.inputs]  # the first stamps per input: why nothing synchronised
+        self.gts: dict[int, object] = {}  # stamp -> gt message, waiting for its frame
+        self.waiting: dict[int, dict] = {}  # stamp -> frame record, waiting for its gt
+        self.per_frame: list[dict] = []
+        self.scored: list[dict] = []
+        self.problems: dict[str, str] = {}
+        self.failed = self.undecodable = 0
+        self.done = False  # --max-frames reached
+
+    def _on_frame(self, left, right, left_info, right_info):
+        self.frames.append((left, right, left_info, right_info))
+
+    def feed(self, m) -> bool:
+        """One message of the bag; False once reading on is of no use (--max-frames reached and
+        no frame awaits its ground truth)."""
+        from .sync import header_stamp_ns
+
+        try:
+            m.msg
+        except BagError as err:  # a damaged message: skip it, as the reader skips chunks
+            self.undecodable += 1
+            self.problems["undecodable"] = (f"{self.undecodable} input messages could not be "
+                                            f"deserialised and were skipped; the first: {err}")
+            return True
+        if self.done and m.topic != self.gt_topic:  # only awaited ground truth still counts
+            return bool(self.waiting)
+        if self.args.include_input:
+            self.writer.write(m.topic, m.data, m.log_time, m.publish_time, m.sequence)
+        stamp = header_stamp_ns(m.msg)
+        if m.topic == self.gt_topic:
+            if stamp in self.waiting:
+                record = self.waiting.pop(stamp)
+                self._score(record, m.msg)
+                _finish(record, self.previews)
+            else:
+                self.gts[stamp] = m.msg
+            return True
+        if m.topic == self.stereo.inputs[0]:
+            self.log_times[stamp] = m.log_time
+        if len(self.stamps[self.index[m.topic]]) < 200:
+            self.stamps[self.index[m.topic]].add(stamp)
+        self.sync.add(self.index[m.topic], m.msg)
+        while self.frames and not self.done:
+            self._process(self.frames.pop(0), m.log_time)
+        return True
+
+    def _process(self, frame: tuple, log_time_now: int) -> None:
+        """One synchronised frame: the pipeline, its outputs at its left image's log time (else
+        ``log_time_now``), its record scored now or waiting for its ground truth."""
+        from ..geometry import StereoGeometry
+        from .conversions import to_rgb8
+        from .pipeline import InputError, camera_from_info
+        from .sync import header_stamp_ns
+
+        left, right, left_info, right_info = frame
+        stamp = header_stamp_ns(left)
+        log_time = self.log_times.pop(stamp, log_time_now)
+        for old in [s for s in self.log_times if s < stamp]:
+            del self.log_times[old]
+        try:
+            result = self.pipeline.process(left, right, left_info, right_info)
+        except InputError as err:
+            self.failed += 1
+            self.problems[err.key] = str(err)
+            return
+        for key, why in result.problems:
+            self.problems[key] = why
+        for key, (name, _) in self.outputs.items():
+            msg = getattr(result, key)
+            if msg is not None:
+                self.writer.write(self.stereo.output(name), msg, log_time)
+        geom = StereoGeometry(camera_from_info(left_info), camera_from_info(right_info))
+        record = {"index": len(self.per_frame), "stamp_ns": stamp, "log_time_ns": log_time,
+                  "latency_ms": 1e3 * result.total_s, "inference_ms": 1e3 * result.inference_s,
+                  "valid_pixels": result.valid_pixels, "pixels": result.pixels,
+                  "_cx": geom.cx_offset, "_pred": predicted_disparity(result.disparity, geom.cx_offset),
+                  "_left": to_rgb8(left)}
+        self.per_frame.append(record)
+        if self.gt_topic is None:
+            _finish(record, self.previews)
+        elif stamp in self.gts:
+            self._score(record, self.gts.pop(stamp))
+            _finish(record, self.previews)
+        else:
+            self.waiting[stamp] = record
+        for old in [s for s in self.gts if s < stamp - GT_WINDOW_NS]:
+            del self.gts[old]
+        for old in [s for s in self.waiting if s < stamp - GT_WINDOW_NS]:
+            _finish(self.waiting.pop(old), self.previews)
+        if self.progress is not None:
+            self.progress.update(1)
+        if self.args.max_frames and len(self.per_frame) >= self.args.max_frames:
+            self.done = True
+
+    def _score(self, record: dict, gt_msg) -> None:
+        from mafnet_ros.metrics import disparity_metrics
+
+        gt, valid = gt_disparity(gt_msg, record["_cx"])
+        pred = record["_pred"]
+        if gt.shape != pred.shape:
+            self.problems["gt_size"] = (f"ground truth is {gt.shape[0]}x{gt.shape[1]}, the images "
+                                        f"{pred.shape[0]}x{pred.shape[1]} (HxW): frames not scored")
+            return
+        record["metrics"] = disparity_metrics(pred, gt, valid)
+        self.scored.append(record["metrics"])
+        record["_gt"] = gt
+
+    def flush(self) -> None:
+        """The frames whose ground truth never came: previewed, unscored."""
+        while self.waiting:
+            _finish(self.waiting.popitem()[1], self.previews)
+
+    def report(self, reader: BagReader, estimator, wall_s: float, interrupted: bool) -> dict:
+        """The report (without ``previews`` and ``report_dir``, which the caller adds)."""
+        from mafnet_ros.metrics import aggregate, latency_stats
+
+        args, stereo = self.args, self.stereo
+        unscored = sum(1 for r in self.per_frame if "metrics" not in r) if self.gt_topic else 0
+        if not self.per_frame and not interrupted and all(self.stamps[:2]) and not self.failed:
+            self.problems["no_sync"] = no_sync_reason(dict(zip(INPUT_NAMES, self.stamps)),
+                                                      args.approximate_sync, args.sync_tolerance)
+        return {
+            "bag": str(args.bag), "output_bag": str(Path(args.output)), "namespace": stereo.namespace,
+            "transport": stereo.transport, "input_topics": stereo.inputs, "gt_topic": self.gt_topic,
+            "output_topics": [stereo.output(n) for n, _ in self.outputs.values()],
+            "model": {"checkpoint": str(estimator.metadata.get("path", args.checkpoint)),
+                      "device": str(estimator.device), "backend": estimator.backend,
+                      "input_scale": args.input_scale, "confidence_threshold": args.confidence_threshold},
+            "frames": len(self.per_frame), "frames_failed": self.failed, "messages_skipped": self.undecodable,
+            "bag_damage": [str(r) for r in reader.recoveries],
+            "sync_dropped": self.sync.dropped, "frames_without_gt": unscored,
+            "metrics": aggregate(self.scored) if self.scored else None,
+            "latency": {"total": latency_stats([r["latency_ms"] / 1e3 for r in self.per_frame]),
+                        "inference": latency_stats([r["inference_ms"] / 1e3 for r in self.per_frame])},
+            "wall_s": wall_s, "interrupted": interrupted, "problems": self.problems,
+            "per_frame": [{k: v for k, v in r.items() if not k.startswith("_")} for r in self.per_frame],
+        }
 
 
 def refuse_output_over_input(out: Path, source: Path) -> None:
