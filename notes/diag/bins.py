@@ -3,6 +3,9 @@
     .venv/bin/python notes/diag/bins.py [CKPT] [layered|photo]        # raw network output, 12 val pairs (seed 10000)
     .venv/bin/python notes/diag/bins.py CKPT synthetic-photo eval [SCALE]   # `mafnet eval`'s set and scoring (holes
                                             # filled), visible non-occluded vs occluded pixels per band; SCALE: input_scale
+    .venv/bin/python notes/diag/bins.py CKPT photo large [SCALE]   # the same scoring on 20 held-out photo-family pairs
+                                            # (val photos, seed 20000) that all reach past 96 px (large_disparity_fraction 1):
+                                            # the eval set has one scene past 144 px, this one has the band in every pair
 """
 import sys
 
@@ -18,9 +21,13 @@ torch.set_num_threads(1)
 ck = sys.argv[1] if len(sys.argv) > 1 else None
 fam = sys.argv[2] if len(sys.argv) > 2 else "layered"
 est = StereoEstimator.load(ck, device="cpu")
-if len(sys.argv) > 3 and sys.argv[3] == "eval":  # the judge's set: 50 pairs at 256x512, as `mafnet eval` scores them
+if len(sys.argv) > 3 and sys.argv[3] in ("eval", "large"):  # scored as `mafnet eval` scores them
     est.input_scale = float(sys.argv[4]) if len(sys.argv) > 4 else 1.0
-    ds = build_dataset(fam, root=None, split="test", length=50)  # `mafnet eval`'s --length default
+    if sys.argv[3] == "eval":  # the judge's set: 50 pairs at 256x512, `mafnet eval`'s --length default
+        ds = build_dataset(fam, root=None, split="test", length=50)
+    else:
+        ds = SyntheticStereo(family=fam, split="val", seed=20_000, size=(256, 512), length=20,
+                             large_disparity_fraction=1.0)
     bands = ((0, 24), (24, 48), (48, 96), (96, 144), (144, 192))
     acc = {(b, part): [0.0, 0, 0] for b in bands for part in ("noc", "occ")}
     total = [0.0, 0]
