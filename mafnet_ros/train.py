@@ -681,7 +681,9 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mafnet train", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog="Errors in the settings or the files print one line (exit 2); "
+                                       "MAFNET_TRACEBACK=1 prints their traceback instead.")
     p.add_argument("--preset", choices=sorted(PRESETS))
     p.add_argument("--config", help="YAML file of TrainConfig keys (applied after the preset)")
     p.add_argument("--out", help="run directory (checkpoints, config.yaml, TensorBoard); resumes if it holds last.pt")
@@ -737,7 +739,10 @@ def main(argv: list[str] | None = None) -> int:
         cfg = resolve_config(args)
         summary = train(cfg, progress=not args.no_progress, stop_after=args.stop_after)
     except (CheckpointError, FileNotFoundError, ValueError, OSError, yaml.YAMLError) as err:
-        # user errors (a missing --root or --init, an unknown dataset, no GPU, an unwritable --out): one line
+        # user errors (a missing --root or --init, an unknown dataset, no GPU, an unwritable --out): one line;
+        # a ValueError can also be a fault of ours deep in a step, hence the opt-in traceback
+        if os.environ.get("MAFNET_TRACEBACK", "0") not in ("", "0"):
+            raise
         print(f"mafnet train: {err}", file=sys.stderr)
         return 2
     except SystemExit as stop:  # refusals that say why (bad settings, a changed resume): the same exit code

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from mafnet_ros.checkpoint import read_checkpoint
+from mafnet_ros.checkpoint import CheckpointError, read_checkpoint
 from mafnet_ros.inference import cpu_has_bf16
 from mafnet_ros.data import SyntheticStereo
 from mafnet_ros.model import MAFNet, MAFNetConfig, loss_pixel_counts, mafnet_loss
@@ -308,6 +308,15 @@ def test_cli_user_errors_are_one_line(tmp_path, capsys):
         err = capsys.readouterr().err
         assert reason in err and "Traceback" not in err, (extra, err)
     assert not (out / "last.pt").exists()
+
+
+def test_cli_traceback_on_request(tmp_path, monkeypatch):
+    """MAFNET_TRACEBACK=1: the error is raised (its traceback printed) instead of one line."""
+    from mafnet_ros.train import main
+
+    monkeypatch.setenv("MAFNET_TRACEBACK", "1")
+    with pytest.raises(CheckpointError, match="missing.pt"):
+        main(["--steps", "3", "--out", str(tmp_path / "o"), "--no-progress", "--init", str(tmp_path / "missing.pt")])
 
 
 def test_another_init_with_an_existing_run_is_refused(tmp_path):
