@@ -682,8 +682,8 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mafnet train", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog="Errors in the settings or the files print one line (exit 2); "
-                                       "MAFNET_TRACEBACK=1 prints their traceback instead.")
+                                epilog="Errors in the files, data or device print one line (exit 2); with "
+                                       "MAFNET_TRACEBACK=1 they are raised with their traceback (exit 1).")
     p.add_argument("--preset", choices=sorted(PRESETS))
     p.add_argument("--config", help="YAML file of TrainConfig keys (applied after the preset)")
     p.add_argument("--out", help="run directory (checkpoints, config.yaml, TensorBoard); resumes if it holds last.pt")

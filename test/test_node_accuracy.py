@@ -23,15 +23,17 @@ from ros_helpers import camera_infos, compressed_msg, image_msg, running
 # (Bad-3 38.7% vs 38.8%): worse than v1.0 on these 4 layered pairs, as on `mafnet eval`'s layered set.
 # These small pairs span disparities up to 192 px on a 256-px-wide image, the hardest part of the
 # generator's range, and one of the 4 (an ambiguous background, EPE 20-34 px) carried most of their EPE.
-# From v1.2 (2026-12-20) the test takes 12 pairs (the first 4 as before): v1.2 5.60 px raw (its first 4:
-# 10.83, the pair at 33.9 px; v1.1's 4.70 and 7.42, 19.8 px). The bound is v1.2 plus ~25%. Offline on
-# 16 such pairs v1.2 is worse than v1.1 (6.18 vs 5.30 px, Bad-3 29.4 vs 28.4%) from three pairs with gross
-# errors; on every `mafnet eval` photo number it is better. Tighten the bound when better weights ship.
+# From v1.2 (2026-12-20) the test takes 12 pairs (the first 4 as before): v1.2 5.60 px raw, 5.05 JPEG,
+# Bad-3 26.1% raw, 26.4% JPEG (its first 4: 10.83 px, the pair at 33.9 px; v1.1: 4.70 px on the 12, 7.42
+# on the 4, that pair at 19.8 px). The bound is v1.2 plus ~25%. Offline on the first 16 of these pairs
+# (layered, val seed 4, 128x256) v1.2 is worse than v1.1 (6.18 vs 5.30 px, Bad-3 29.4 vs 28.4%) from three
+# pairs with gross errors; on every `mafnet eval` photo number it is better. Tighten the bound when better
+# weights ship.
 PAIRS = 12
 EPE_BOUND = 7.0
 # The same pairs JPEG-compressed (OpenCV quality 95) through image_transport compressed may raise
 # Bad-3 by at most this many percentage points. Bad-3, not EPE: on 4 pairs JPEG's EPE cost is a
-# few pixels with huge errors (v0.9: EPE 7.06 -> 9.68 px while Bad-3 went 38.5 -> 38.9%; v0.8
+# few pixels with huge errors (on the first 4 pairs, v0.9: EPE 7.06 -> 9.68 px while Bad-3 went 38.5 -> 38.9%; v0.8
 # 7.38 -> 8.48 px, Bad-3 39.3 -> 39.3%), and it moves between weights that are equally robust on
 # more pairs (16 synthetic-photo val pairs at 256x512, offline, JPEG 95: v0.8 EPE +0.01 px, v0.9
 # +0.04; Bad-3 +0.1 and +0.4 points). Decoding faults are caught exactly elsewhere

@@ -478,10 +478,12 @@ def test_cli_bad_checkpoint_and_settings_say_why(tmp_path, synth, capsys):
     for extra, reason in [(["--checkpoint", str(tmp_path / "missing.pt")], "does not exist"),
                           (["--input-scale", "2"], "--input-scale 2.0 must be in (0.1, 1.0]"),
                           (["--confidence-threshold", "1.5"], "must be in [0, 1]"),
-                          (["--max-frames", "-1"], "must be >= 0")]:
+                          (["--max-frames", "-1"], "must be >= 0"),
+                          (["--approximate-sync", "--queue-size", "0"], "--queue-size 0 must be >= 1"),
+                          (["--approximate-sync", "--sync-tolerance", "-1"], "--sync-tolerance -1 >= 0")]:
         assert replay_main([str(synth), "-o", str(tmp_path / "o"), *extra]) == 1
         assert reason in capsys.readouterr().err
-        assert not (tmp_path / "o").exists()
+        assert not (tmp_path / "o").exists() and not (tmp_path / "o.report").exists()
 
 
 def test_a_signal_while_closing_still_finishes_the_bag_and_the_report(tmp_path, synth, random_checkpoint,

@@ -281,10 +281,12 @@ def test_sigterm_to_the_process_group_still_checkpoints(tmp_path):
     assert 2 <= read_checkpoint(tmp_path / "g" / "last.pt")["step"] < 100
 
 
-def test_cli_user_errors_are_one_line(tmp_path, capsys):
+def test_cli_user_errors_are_one_line(tmp_path, capsys, monkeypatch):
     """Bad settings, a missing --root or --init, another variant's --init, no such device: one line,
     exit 2, nothing written."""
     from mafnet_ros.train import main
+
+    monkeypatch.delenv("MAFNET_TRACEBACK", raising=False)
 
     out = tmp_path / "o"
     base = ["--steps", "3", "--out", str(out), "--no-progress"]

@@ -333,6 +333,9 @@ def replay(args) -> dict:
         raise BagError(f"--confidence-threshold {args.confidence_threshold} must be in [0, 1]")
     if args.max_frames < 0:
         raise BagError(f"--max-frames {args.max_frames} must be >= 0 (0: all)")
+    if args.queue_size < 1 or args.sync_tolerance < 0:
+        raise BagError(f"--queue-size {args.queue_size} must be >= 1 and --sync-tolerance "
+                       f"{args.sync_tolerance:g} >= 0")
     try:
         estimator = StereoEstimator.load(args.checkpoint, device=args.device, backend=args.backend,
                                          num_threads=args.num_threads)
@@ -355,6 +358,10 @@ def replay(args) -> dict:
     if settings.publish_confidence:
         outputs["confidence"] = ("confidence", IMAGE)
     expected = min(reader.topics[stereo.inputs[0]].message_count, args.max_frames or math.inf)
+    progress = None
+    if not args.no_progress:
+        from tqdm import tqdm
+        progress = tqdm(total=int(expected), unit="frame", desc="replay", file=sys.stderr)
     try:
         report_dir.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -362,15 +369,11 @@ def replay(args) -> dict:
     for name in REPORT_FILES:  # --overwrite: no preview of an earlier replay stays beside this report
         (report_dir / name).unlink(missing_ok=True)
     previews = Previews(report_dir, int(expected), _frame_rate(reader, stereo.inputs[0]))
-    writer = BagWriter(out, overwrite=args.overwrite)
-    progress = None
-    if not args.no_progress:
-        from tqdm import tqdm
-        progress = tqdm(total=int(expected), unit="frame", desc="replay", file=sys.stderr)
-    run = _FrameLoop(args, stereo, gt_topic, pipeline, outputs, writer, previews, progress)
-    t_start = time.perf_counter()
     interrupted = finishing = False  # finishing: the held block below closes the bag and writes the report
+    writer = BagWriter(out, overwrite=args.overwrite)
+    t_start = time.perf_counter()
     try:  # from here on, an interrupt (Ctrl-C, SIGTERM) still closes the bag and writes the report
+        run = _FrameLoop(args, stereo, gt_topic, pipeline, outputs, writer, previews, progress)
         try:
             for _, (name, type_name) in outputs.items():
                 writer.add_topic(stereo.output(name), type_name, [qos_to_dict(OUTPUT_QOS)])

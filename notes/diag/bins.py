@@ -26,7 +26,7 @@ if len(sys.argv) > 3 and sys.argv[3] in ("eval", "large"):  # scored as `mafnet 
     if sys.argv[3] == "eval":  # the judge's set: 50 pairs at 256x512, `mafnet eval`'s --length default
         ds = build_dataset(fam, root=None, split="test", length=50)
     else:
-        ds = SyntheticStereo(family=fam, split="val", seed=20_000, size=(256, 512), length=20,
+        ds = SyntheticStereo(family=fam.removeprefix("synthetic-"), split="val", seed=20_000, size=(256, 512), length=20,
                              large_disparity_fraction=1.0)
     bands = ((0, 24), (24, 48), (48, 96), (96, 144), (144, 192))
     acc = {(b, part): [0.0, 0, 0] for b in bands for part in ("noc", "occ")}
