@@ -27,7 +27,8 @@ from ros_helpers import camera_infos, compressed_msg, image_msg, running
 # Bad-3 26.1% raw, 26.4% JPEG (its first 4: 10.83 px, the pair at 33.9 px; v1.1: 4.70 px on the 12, 7.42
 # on the 4, that pair at 19.8 px). The bound is v1.2 plus ~25%. Offline on the first 16 of these pairs
 # (layered, val seed 4, 128x256) v1.2 is worse than v1.1 (6.18 vs 5.30 px, Bad-3 29.4 vs 28.4%) from three
-# pairs with gross errors; on every `mafnet eval` photo number it is better. Tighten the bound when better
+# pairs with gross errors; on every `mafnet eval` photo number it is better. v1.3 (2026-12-20): 4.77 px
+# raw, 4.67 JPEG, Bad-3 26.3% / 26.4% (offline on the 16: 5.40 px, 28.4%). Tighten the bound when better
 # weights ship.
 PAIRS = 12
 EPE_BOUND = 7.0
