@@ -511,6 +511,46 @@ def test_a_signal_while_closing_still_finishes_the_bag_and_the_report(tmp_path, 
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
 
 
+def test_a_signal_between_a_frames_outputs_does_not_split_the_frame(tmp_path, synth, random_checkpoint,
+                                                                     monkeypatch):
+    """Ctrl-C right after a frame's disparity is written (before its depth and its record) used to
+    leave one frame more in the bag than in the report: the frame is finished first now."""
+    import os
+    import signal
+
+    import mafnet_ros.ros.replay as rp
+
+    real_write, sent = rp.BagWriter.write, []
+
+    def write_with_ctrl_c(self, topic, *rest, **kw):
+        real_write(self, topic, *rest, **kw)
+        if topic.endswith("/disparity") and not sent:
+            sent.append(os.kill(os.getpid(), signal.SIGINT))
+
+    monkeypatch.setattr(rp.BagWriter, "write", write_with_ctrl_c)
+    out = tmp_path / "o"
+    assert replay_main([str(synth), "-o", str(out), "--checkpoint", str(random_checkpoint), "--no-progress"]) == 130
+    report = json.loads((tmp_path / "o.report" / "report.json").read_text())
+    assert report["interrupted"] is True and report["frames"] == 1
+    written = BagReader(out).topics
+    assert written["/cam/disparity"].message_count == written["/cam/depth/image"].message_count == 1
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_an_atomic_section_delivers_a_held_signal_when_it_ends():
+    import os
+    import signal
+
+    from mafnet_ros.ros.replay import AtomicSection
+
+    reached = []
+    with pytest.raises(KeyboardInterrupt):
+        with AtomicSection():
+            os.kill(os.getpid(), signal.SIGINT)
+            reached.append("after the signal")
+    assert reached == ["after the signal"] and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
 def test_held_signals_second_one_abandons_and_ignored_ones_stay_ignored():
     import os
     import signal
@@ -570,16 +610,16 @@ def test_a_signal_while_the_report_is_written_exits_130(tmp_path, synth, random_
     import os
     import signal
 
-    import mafnet_ros.metrics
+    import mafnet_ros.ros.replay as rp
 
-    real_stats, sent = mafnet_ros.metrics.latency_stats, []
+    real_stats, sent = rp.latency_stats, []
 
     def stats_with_ctrl_c(values):
         if not sent:  # once: a second one would abandon the report
             sent.append(os.kill(os.getpid(), signal.SIGINT))
         return real_stats(values)
 
-    monkeypatch.setattr(mafnet_ros.metrics, "latency_stats", stats_with_ctrl_c)  # replay imports it per call
+    monkeypatch.setattr(rp, "latency_stats", stats_with_ctrl_c)
     out = tmp_path / "o"
     assert replay_main([str(synth), "-o", str(out), "--checkpoint", str(random_checkpoint), "--no-progress"]) == 130
     report = json.loads((tmp_path / "o.report" / "report.json").read_text())

@@ -37,11 +37,16 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from ..visualize import write_image
+from ..geometry import StereoGeometry
+from ..metrics import aggregate, disparity_metrics, latency_stats
+from ..visualize import colorize_disparity, disparity_range, write_image
 from .bag import BagError, BagReader, BagWriter, TopicInfo, format_topics, qos_to_dict
-from .pipeline import OUTPUT_QOS
+from .conversions import image_to_numpy, to_rgb8
+from .pipeline import OUTPUT_QOS, InputError, PipelineSettings, StereoPipeline, camera_from_info
+from .sync import ApproximateTimeSynchronizer, ExactTimeSynchronizer, header_stamp_ns
 
 IMAGE = "sensor_msgs/msg/Image"
 COMPRESSED = "sensor_msgs/msg/CompressedImage"
@@ -187,8 +192,6 @@ def resolve_gt_topic(topics: dict[str, TopicInfo], name: str, stereo: StereoTopi
 
 def gt_disparity(msg, cx_offset: float | None) -> tuple[np.ndarray, np.ndarray]:
     """Ground truth as (x_l - x_r, valid) from a DisparityImage or a 32FC1 Image."""
-    from .conversions import image_to_numpy
-
     if hasattr(msg, "min_disparity"):  # DisparityImage
         d = np.array(image_to_numpy(msg.image), dtype=np.float32)
         with np.errstate(invalid="ignore"):
@@ -203,8 +206,6 @@ def gt_disparity(msg, cx_offset: float | None) -> tuple[np.ndarray, np.ndarray]:
 
 def predicted_disparity(dmsg, cx_offset: float | None) -> np.ndarray:
     """The pipeline's DisparityImage back to x_l - x_r with NaN invalid."""
-    from .conversions import image_to_numpy
-
     d = np.array(image_to_numpy(dmsg.image), dtype=np.float32)
     d[~(d >= dmsg.min_disparity)] = np.nan
     return d + np.float32(cx_offset or 0.0)
@@ -224,10 +225,6 @@ class Previews:
         self.index = 0
 
     def add(self, left_rgb: np.ndarray, disp: np.ndarray, gt: np.ndarray | None) -> None:
-        import cv2
-
-        from mafnet_ros.visualize import colorize_disparity, disparity_range
-
         if self.range is None:  # one colour scale for the whole sequence
             ref = gt if gt is not None else disp
             finite = ref[np.isfinite(ref)]
@@ -309,10 +306,8 @@ def _frame_rate(reader: BagReader, topic: str) -> float:
 
 def replay(args) -> dict:
     """Run the replay; returns the report dict (also written to OUT.report/report.json)."""
-    from mafnet_ros.checkpoint import CheckpointError
+    from mafnet_ros.checkpoint import CheckpointError  # torch: imported when a replay runs, not for --help
     from mafnet_ros.inference import StereoEstimator
-
-    from .pipeline import PipelineSettings, StereoPipeline
 
     reader = BagReader(args.bag)
     stereo = find_stereo_topics(reader.topics, args.namespace, args.transport,
@@ -423,8 +418,6 @@ class _FrameLoop:
 
     def __init__(self, args, stereo: StereoTopics, gt_topic: str | None, pipeline, outputs: dict,
                  writer: BagWriter, previews: Previews, progress):
-        from .sync import ApproximateTimeSynchronizer, ExactTimeSynchronizer
-
         self.args, self.stereo, self.gt_topic, self.pipeline = args, stereo, gt_topic, pipeline
         self.outputs, self.writer, self.previews, self.progress = outputs, writer, previews, progress
         self.topics = stereo.inputs + ([gt_topic] if gt_topic else [])
@@ -451,8 +444,6 @@ class _FrameLoop:
     def feed(self, m) -> bool:
         """One message of the bag; False once reading on is of no use (--max-frames reached and
         no frame awaits its ground truth)."""
-        from .sync import header_stamp_ns
-
         try:
             m.msg
         except BagError as err:  # a damaged message: skip it, as the reader skips chunks
@@ -485,11 +476,6 @@ class _FrameLoop:
     def _process(self, frame: tuple, log_time_now: int) -> None:
         """One synchronised frame: the pipeline, its outputs at its left image's log time (else
         ``log_time_now``), its record scored now or waiting for its ground truth."""
-        from ..geometry import StereoGeometry
-        from .conversions import to_rgb8
-        from .pipeline import InputError, camera_from_info
-        from .sync import header_stamp_ns
-
         left, right, left_info, right_info = frame
         stamp = header_stamp_ns(left)
         log_time = self.log_times.pop(stamp, log_time_now)
@@ -503,17 +489,18 @@ class _FrameLoop:
             return
         for key, why in result.problems:
             self.problems[key] = why
-        for key, (name, _) in self.outputs.items():
-            msg = getattr(result, key)
-            if msg is not None:
-                self.writer.write(self.stereo.output(name), msg, log_time)
         geom = StereoGeometry(camera_from_info(left_info), camera_from_info(right_info))
         record = {"index": len(self.per_frame), "stamp_ns": stamp, "log_time_ns": log_time,
                   "latency_ms": 1e3 * result.total_s, "inference_ms": 1e3 * result.inference_s,
                   "valid_pixels": result.valid_pixels, "pixels": result.pixels,
                   "_cx": geom.cx_offset, "_pred": predicted_disparity(result.disparity, geom.cx_offset),
                   "_left": to_rgb8(left)}
-        self.per_frame.append(record)
+        with AtomicSection():  # Ctrl-C lands before or after: the bag and the report agree on the frames
+            for key, (name, _) in self.outputs.items():
+                msg = getattr(result, key)
+                if msg is not None:
+                    self.writer.write(self.stereo.output(name), msg, log_time)
+            self.per_frame.append(record)
         if self.gt_topic is None:
             _finish(record, self.previews)
         elif stamp in self.gts:
@@ -531,8 +518,6 @@ class _FrameLoop:
             self.done = True
 
     def _score(self, record: dict, gt_msg) -> None:
-        from mafnet_ros.metrics import disparity_metrics
-
         gt, valid = gt_disparity(gt_msg, record["_cx"])
         pred = record["_pred"]
         if gt.shape != pred.shape:
@@ -550,8 +535,6 @@ class _FrameLoop:
 
     def report(self, reader: BagReader, estimator, wall_s: float, interrupted: bool) -> dict:
         """The report (without ``previews`` and ``report_dir``, which the caller adds)."""
-        from mafnet_ros.metrics import aggregate, latency_stats
-
         args, stereo = self.args, self.stereo
         unscored = sum(1 for r in self.per_frame if "metrics" not in r) if self.gt_topic else 0
         if not self.per_frame and not interrupted and all(self.stamps[:2]) and not self.failed:
@@ -671,7 +654,8 @@ class HeldSignals:
         if self.interrupted or self.signum is not None:
             raise KeyboardInterrupt
         self.signum = signum
-        print(self.NOTE, file=sys.stderr, flush=True)
+        if self.NOTE:
+            print(self.NOTE, file=sys.stderr, flush=True)
 
     def __enter__(self) -> "HeldSignals":
         if threading.current_thread() is threading.main_thread():
@@ -684,6 +668,18 @@ class HeldSignals:
     def __exit__(self, *exc) -> None:
         for s, handler in self._previous.items():  # None: a handler not set from Python
             signal.signal(s, signal.SIG_DFL if handler is None else handler)
+
+
+class AtomicSection(HeldSignals):
+    """A block that a SIGINT / SIGTERM does not cut in two: the first one is held and delivered again
+    (to the handler it would have reached) when the block ends; a second one raises at once."""
+
+    NOTE = None
+
+    def __exit__(self, *exc) -> None:
+        super().__exit__(*exc)
+        if self.signum is not None:
+            signal.raise_signal(self.signum)
 
 
 def _interrupt(signum, frame):
