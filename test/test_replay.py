@@ -514,9 +514,12 @@ def test_a_signal_while_closing_still_finishes_the_bag_and_the_report(tmp_path, 
 def test_a_signal_between_a_frames_outputs_does_not_split_the_frame(tmp_path, synth, random_checkpoint,
                                                                      monkeypatch):
     """Ctrl-C right after a frame's disparity is written (before its depth and its record) used to
-    leave one frame more in the bag than in the report: the frame is finished first now."""
+    leave one frame more in the bag than in the report: the whole frame is done first now (bag,
+    report and preview)."""
     import os
     import signal
+
+    import cv2
 
     import mafnet_ros.ros.replay as rp
 
@@ -531,7 +534,8 @@ def test_a_signal_between_a_frames_outputs_does_not_split_the_frame(tmp_path, sy
     out = tmp_path / "o"
     assert replay_main([str(synth), "-o", str(out), "--checkpoint", str(random_checkpoint), "--no-progress"]) == 130
     report = json.loads((tmp_path / "o.report" / "report.json").read_text())
-    assert report["interrupted"] is True and report["frames"] == 1
+    assert report["interrupted"] is True and report["frames"] == 1 and len(report["per_frame"]) == 1
+    assert cv2.VideoCapture(str(tmp_path / "o.report" / "preview.mp4")).get(cv2.CAP_PROP_FRAME_COUNT) == 1
     written = BagReader(out).topics
     assert written["/cam/disparity"].message_count == written["/cam/depth/image"].message_count == 1
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
@@ -547,8 +551,40 @@ def test_an_atomic_section_delivers_a_held_signal_when_it_ends():
     with pytest.raises(KeyboardInterrupt):
         with AtomicSection():
             os.kill(os.getpid(), signal.SIGINT)
-            reached.append("after the signal")
-    assert reached == ["after the signal"] and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+            os.kill(os.getpid(), signal.SIGINT)  # a second one does not cut the block either
+            reached.append("after the signals")
+    assert reached == ["after the signals"] and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    with pytest.raises(OSError, match="disk full"):  # an error in the block is not replaced by the signal
+        with AtomicSection():
+            os.kill(os.getpid(), signal.SIGINT)
+            raise OSError("disk full")
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_held_signals_restore_every_handler_when_one_raises(monkeypatch):
+    """A Ctrl-C that lands as soon as SIGINT's handler is back must not leave SIGTERM's behind."""
+    import signal
+
+    from mafnet_ros.ros import replay as rp
+
+    real, calls = signal.signal, []
+
+    def signal_that_interrupts_once(s, h):
+        previous = real(s, h)
+        calls.append(s)
+        if len(calls) == 3:  # the first handler put back (two were installed)
+            raise KeyboardInterrupt
+        return previous
+
+    monkeypatch.setattr(rp.signal, "signal", signal_that_interrupts_once)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with rp.HeldSignals():
+                pass
+    finally:
+        monkeypatch.undo()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
 
 
 def test_held_signals_second_one_abandons_and_ignored_ones_stay_ignored():

@@ -495,27 +495,27 @@ class _FrameLoop:
                   "valid_pixels": result.valid_pixels, "pixels": result.pixels,
                   "_cx": geom.cx_offset, "_pred": predicted_disparity(result.disparity, geom.cx_offset),
                   "_left": to_rgb8(left)}
-        with AtomicSection():  # Ctrl-C lands before or after: the bag and the report agree on the frames
+        with AtomicSection():  # Ctrl-C lands before or after a frame: bag, report and previews agree
             for key, (name, _) in self.outputs.items():
                 msg = getattr(result, key)
                 if msg is not None:
                     self.writer.write(self.stereo.output(name), msg, log_time)
             self.per_frame.append(record)
-        if self.gt_topic is None:
-            _finish(record, self.previews)
-        elif stamp in self.gts:
-            self._score(record, self.gts.pop(stamp))
-            _finish(record, self.previews)
-        else:
-            self.waiting[stamp] = record
-        for old in [s for s in self.gts if s < stamp - GT_WINDOW_NS]:
-            del self.gts[old]
-        for old in [s for s in self.waiting if s < stamp - GT_WINDOW_NS]:
-            _finish(self.waiting.pop(old), self.previews)
-        if self.progress is not None:
-            self.progress.update(1)
-        if self.args.max_frames and len(self.per_frame) >= self.args.max_frames:
-            self.done = True
+            if self.gt_topic is None:
+                _finish(record, self.previews)
+            elif stamp in self.gts:
+                self._score(record, self.gts.pop(stamp))
+                _finish(record, self.previews)
+            else:
+                self.waiting[stamp] = record
+            for old in [s for s in self.gts if s < stamp - GT_WINDOW_NS]:
+                del self.gts[old]
+            for old in [s for s in self.waiting if s < stamp - GT_WINDOW_NS]:
+                _finish(self.waiting.pop(old), self.previews)
+            if self.progress is not None:
+                self.progress.update(1)
+            if self.args.max_frames and len(self.per_frame) >= self.args.max_frames:
+                self.done = True
 
     def _score(self, record: dict, gt_msg) -> None:
         gt, valid = gt_disparity(gt_msg, record["_cx"])
@@ -642,7 +642,8 @@ class HeldSignals:
     """Within the block the first SIGINT / SIGTERM is recorded (``signum``) instead of raised, with a
     note on stderr; the next one raises KeyboardInterrupt (at once if ``interrupted``: the replay
     was stopped by one already). Ignored signals stay ignored. In the main thread only (Python runs
-    signal handlers there; elsewhere a no-op); the previous handlers are restored on exit."""
+    signal handlers there; elsewhere a no-op); the previous handlers are restored on exit, each
+    one even if a signal raises while the others are put back."""
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
     NOTE = "mafnet replay: interrupted; finishing the output bag and the report (again to abandon them)"
@@ -654,31 +655,55 @@ class HeldSignals:
         if self.interrupted or self.signum is not None:
             raise KeyboardInterrupt
         self.signum = signum
+        self._note()
+
+    def _note(self) -> None:
         if self.NOTE:
             print(self.NOTE, file=sys.stderr, flush=True)
 
     def __enter__(self) -> "HeldSignals":
         if threading.current_thread() is threading.main_thread():
-            self._previous = {s: signal.signal(s, self._hold) for s in self.SIGNALS
-                              if signal.getsignal(s) is not signal.SIG_IGN}
+            try:  # one at a time into _previous, so that what was replaced is restored
+                for s in self.SIGNALS:
+                    if signal.getsignal(s) is not signal.SIG_IGN:
+                        self._previous[s] = signal.signal(s, self._hold)
+            except BaseException:  # a signal while installing: `with` calls no __exit__
+                HeldSignals.__exit__(self)
+                raise
             if self.interrupted:
-                print(self.NOTE, file=sys.stderr, flush=True)
+                self._note()
         return self
 
     def __exit__(self, *exc) -> None:
-        for s, handler in self._previous.items():  # None: a handler not set from Python
+        _restore_handlers(list(self._previous.items()))
+        self._previous = {}
+
+
+def _restore_handlers(handlers: list) -> None:
+    """Put back (signal, handler) pairs (None: a handler not set from Python, restored as SIG_DFL);
+    a KeyboardInterrupt raised by one already restored does not leave the rest behind."""
+    if handlers:
+        (s, handler), rest = handlers[0], handlers[1:]
+        try:
             signal.signal(s, signal.SIG_DFL if handler is None else handler)
+        finally:
+            _restore_handlers(rest)
 
 
 class AtomicSection(HeldSignals):
-    """A block that a SIGINT / SIGTERM does not cut in two: the first one is held and delivered again
-    (to the handler it would have reached) when the block ends; a second one raises at once."""
+    """A block that SIGINT / SIGTERM do not cut in two: every one that comes is held, and the first is
+    delivered again (to the handler it would have reached) when the block ends, unless the block
+    ends by an exception, which then goes on alone. For short blocks: no signal abandons one."""
 
     NOTE = None
 
-    def __exit__(self, *exc) -> None:
-        super().__exit__(*exc)
-        if self.signum is not None:
+    def _hold(self, signum, frame):
+        if self.signum is None:
+            self.signum = signum
+
+    def __exit__(self, exc_type, *rest) -> None:
+        super().__exit__(exc_type, *rest)
+        if self.signum is not None and exc_type is None:
             signal.raise_signal(self.signum)
 
 
