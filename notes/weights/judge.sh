@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Judge a finished training stage against the shipped weights (issue 3), ~8 min on 2 cores:
+# Judge a finished training stage against the shipped weights (issue 3), ~1-2 min on 2 free cores:
 #   bash notes/weights/judge.sh RUN STAGE VERSION "COMMAND"   e.g.
 #   bash notes/weights/judge.sh /work/runs/stage10 10 0.9 "mafnet train --preset synthetic-cpu --init <v0.8> --seed 9 --lr 2e-4 --cpu-bf16 --steps 8000 --val-every 500"
 # Writes the candidate /tmp/judge/cand.pt and `mafnet eval` of candidate (with OpenCV) and shipped
@@ -19,4 +19,5 @@ for n in synthetic-photo synthetic-layered real-motorcycle; do
   $PY -m mafnet_ros.cli eval --dataset $n --checkpoint $J/shipped.pt --out $J/shipped/$n --baselines none
 done
 $PY -m mafnet_ros.cli eval --dataset real-motorcycle --checkpoint $J/cand.pt --dense --baselines none --out $J/cand/real-dense
+$PY notes/weights/compare.py $J
 echo "judged: /tmp/judge/cand vs /tmp/judge/shipped"
