@@ -655,11 +655,7 @@ class HeldSignals:
         if self.interrupted or self.signum is not None:
             raise KeyboardInterrupt
         self.signum = signum
-        self._note()
-
-    def _note(self) -> None:
-        if self.NOTE:
-            print(self.NOTE, file=sys.stderr, flush=True)
+        print(self.NOTE, file=sys.stderr, flush=True)
 
     def __enter__(self) -> "HeldSignals":
         if threading.current_thread() is threading.main_thread():
@@ -671,7 +667,7 @@ class HeldSignals:
                 HeldSignals.__exit__(self)
                 raise
             if self.interrupted:
-                self._note()
+                print(self.NOTE, file=sys.stderr, flush=True)
         return self
 
     def __exit__(self, *exc) -> None:
@@ -681,21 +677,21 @@ class HeldSignals:
 
 def _restore_handlers(handlers: list) -> None:
     """Put back (signal, handler) pairs (None: a handler not set from Python, restored as SIG_DFL);
-    a KeyboardInterrupt raised by one already restored does not leave the rest behind."""
-    if handlers:
-        (s, handler), rest = handlers[0], handlers[1:]
+    a KeyboardInterrupt raised by one already restored is raised after the rest are back."""
+    raised = None
+    for s, handler in handlers:
         try:
             signal.signal(s, signal.SIG_DFL if handler is None else handler)
-        finally:
-            _restore_handlers(rest)
+        except BaseException as err:
+            raised = raised or err
+    if raised is not None:
+        raise raised
 
 
 class AtomicSection(HeldSignals):
     """A block that SIGINT / SIGTERM do not cut in two: every one that comes is held, and the first is
     delivered again (to the handler it would have reached) when the block ends, unless the block
     ends by an exception, which then goes on alone. For short blocks: no signal abandons one."""
-
-    NOTE = None
 
     def _hold(self, signum, frame):
         if self.signum is None:
