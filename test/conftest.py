@@ -22,6 +22,13 @@ def random_checkpoint(tmp_path_factory):
     return path
 
 
+@pytest.fixture(scope="session")
+def onnx_cache(tmp_path_factory):
+    """One ``$MAFNET_CACHE`` for the tests that load ``random_checkpoint`` with the onnxruntime
+    backend: the first exports it (minutes on a slow CPU), the others open that cached file."""
+    return tmp_path_factory.mktemp("mafnet_cache")
+
+
 def pytest_collection_modifyitems(config, items):
     from mafnet_ros.inference import default_weights_path
 

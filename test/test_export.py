@@ -65,19 +65,20 @@ def test_onnx_parity_at_several_sizes(onnx_model):
         assert r["mean_abs_px"] < 1e-3, r
 
 
-def test_onnxruntime_backend_matches_torch_backend(random_checkpoint, tmp_path, monkeypatch):
-    monkeypatch.setenv("MAFNET_CACHE", str(tmp_path))
+def test_onnxruntime_backend_matches_torch_backend(random_checkpoint, onnx_cache, monkeypatch):
+    monkeypatch.setenv("MAFNET_CACHE", str(onnx_cache))
     from mafnet_ros.inference import StereoEstimator
 
     rng = np.random.default_rng(0)
     left = rng.integers(0, 255, (50, 250, 3), dtype=np.uint8)
     right = np.roll(left, -4, 1)
-    a = StereoEstimator.load(random_checkpoint, device="cpu").predict(left, right)
+    torch_estimator = StereoEstimator.load(random_checkpoint, device="cpu")
+    a = torch_estimator.predict(left, right)
     b = StereoEstimator.load(random_checkpoint, device="cpu", backend="onnxruntime").predict(left, right)
     both = np.isfinite(a) & np.isfinite(b)
     assert both.mean() > 0.5 * np.isfinite(a).mean()
     assert np.abs(a[both] - b[both]).mean() < 1e-3
-    assert list(tmp_path.glob("*.onnx")), "the export is cached"
+    assert cache_path(torch_estimator.model).is_file(), "the export is cached"
 
 
 def test_tensorrt_keeps_its_engines(monkeypatch, tmp_path):

@@ -264,9 +264,12 @@ def test_latency_and_memory_under_a_fast_stream(random_checkpoint):
                          for kv in s.values if kv.key == "inference latency (ms)" and kv.value != "nan"]
     finally:
         out, _ = _interrupt(proc)
-    assert n1 - n0 >= 20, f"only {n1 - n0} outputs in 3 s"
     assert inference, "no inference latency in /diagnostics"
     inf = max(inference)
+    # Throughput relative to this machine's own inference time (a speed target belongs in `mafnet bench`):
+    # a node that keeps up outputs about 3 s / inference; half of that, and enough outputs to compare thirds.
+    expected = 3.0 / inf
+    assert n1 - n0 >= max(6, 0.5 * expected), f"only {n1 - n0} outputs in 3 s at {inf * 1e3:.0f} ms per inference"
     late = np.array(lat[n0:]) - inf  # what a frame waited beyond its own inference
     first, last = np.median(late[: len(late) // 3]), np.median(late[-len(late) // 3:])
     print(f"inference {inf * 1e3:.1f} ms (max of the 1 s means), outputs {n1 - n0} in 3 s; stamp-to-arrival minus "
