@@ -33,7 +33,7 @@ $(STAMP): setup.py
 	touch $(STAMP)
 
 test: $(STAMP)
-	$(PY) -m pytest -q -ra test
+	$(PY) -m pytest -q -ra --durations=15 test
 
 demo: $(STAMP)
 	$(PY) -m mafnet_ros.ros.demo --out $(DEMO_OUT)
