@@ -24,8 +24,9 @@ def random_checkpoint(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def onnx_cache(tmp_path_factory):
-    """One ``$MAFNET_CACHE`` for the tests that load ``random_checkpoint`` with the onnxruntime
-    backend: the first exports it (minutes on a slow CPU), the others open that cached file."""
+    """One ``$MAFNET_CACHE`` for the tests that run ``random_checkpoint`` with the onnxruntime
+    backend (bench's onnxruntime rows, the backend parity test, the node's): the first exports it
+    (minutes on a slow CPU), the others open that cached file."""
     return tmp_path_factory.mktemp("mafnet_cache")
 
 

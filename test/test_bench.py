@@ -144,14 +144,15 @@ def test_onnxruntime_on_cuda_only_with_a_gpu_provider(monkeypatch):
 
 
 @pytest.fixture(scope="module")
-def onnx_report(tmp_path_factory):
-    """onnxruntime's rows at two sizes, the larger first, with precisions it does not run asked for."""
+def onnx_report(tmp_path_factory, random_checkpoint, onnx_cache):
+    """onnxruntime's rows at two sizes, the larger first, with precisions it does not run asked for
+    (``random_checkpoint`` in the shared ``onnx_cache``: one export for this module and the others)."""
     out = tmp_path_factory.mktemp("bench_ort")
     with pytest.MonkeyPatch.context() as m:
-        m.setenv("MAFNET_CACHE", str(out / "cache"))
-        rc = bench.main(["--backends", "onnxruntime", "--precisions", "fp32,bf16", "--variants", "baseline",
-                         "--sizes", "256x512,128x256", "--scales", "1.0", "--runs", "3", "--warmup", "1",
-                         "--no-opencv", "--no-node", "--silent", "--out", str(out)])
+        m.setenv("MAFNET_CACHE", str(onnx_cache))
+        rc = bench.main(["--backends", "onnxruntime", "--precisions", "fp32,bf16", "--variants", "mafnet",
+                         "--checkpoint", str(random_checkpoint), "--sizes", "256x512,128x256", "--scales", "1.0",
+                         "--runs", "3", "--warmup", "1", "--no-opencv", "--no-node", "--silent", "--out", str(out)])
     return rc, out, json.loads((out / "bench.json").read_text()) if rc == 0 else None
 
 
@@ -197,7 +198,7 @@ def test_onnxruntime_rows_measure_the_arena(onnx_report):
     assert rc == 0
     small = next(r for r in report["results"] if r["size"] == "128x256")
     assert small["device"] == "cpu" and small["peak_note"] is None
-    assert small["peak_mib"] > _largest_intermediate_mib("baseline", 128, 256)
+    assert small["peak_mib"] > _largest_intermediate_mib("mafnet", 128, 256)
 
 
 def test_p95_of_few_frames_is_the_max_and_marked():

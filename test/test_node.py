@@ -600,7 +600,7 @@ def keep_torch_threads():
 def test_num_threads_live_with_onnxruntime(ros, random_checkpoint, onnx_cache, monkeypatch, keep_torch_threads):
     """num_threads set through the parameter service rebuilds the onnxruntime session with that
     thread count (it is fixed when a session is created); the node answers before and after."""
-    monkeypatch.setenv("MAFNET_CACHE", str(onnx_cache))  # exported once per session (test_export's or here)
+    monkeypatch.setenv("MAFNET_CACHE", str(onnx_cache))  # one export a session (conftest)
     left, right = stereo_pair(seed=11)
     ref = StereoEstimator.load(random_checkpoint, device="cpu", backend="onnxruntime", num_threads=1)
     want = expected(ref, left, right, 0.0)
