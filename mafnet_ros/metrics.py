@@ -57,8 +57,9 @@ METRICS = ("epe",) + tuple(f"bad{t}" for t in THRESHOLDS) + ("d1", "density")
 #    (middlebury_weight): per-image weighted mean.
 #  eth3d: its evaluator (ETH3D/two-view-evaluation, main.cc ComputeMetrics) scores one image at a
 #    time (finite GT; noc = mask0nocc == 255; bad-t counts err > t), so its table's numbers are
-#    per-image numbers combined (we take their mean; the website's weighting is not published). It skips pixels without an estimate and reports their share as "coverage";
-#    we fill them first as for every benchmark (above) and report the share as density.
+#    per-image numbers combined (we take their mean; the website's weighting is not published).
+#    It skips pixels without an estimate and reports their share as "coverage"; we fill them first,
+#    as for every benchmark (above), and report the share as density.
 #  sceneflow: per-image EPE averaged over images, as the common loaders (PSMNet, GwcNet, ...) do
 #    at batch size 1.
 #  our synthetic sets and the real scene: pooled, the rule training validation uses (train.validate
