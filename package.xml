@@ -26,7 +26,9 @@
   <exec_depend>python3-tqdm</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-skimage</exec_depend>
-  <!-- torch, onnxruntime, mcap (with zstandard): no rosdep keys; installed with pip into a venv (see README). -->
+  <!-- torch, mcap and zstandard have no rosdep keys in rosdistro's python.yaml (python3-pytorch-pip is
+       end-of-life): installed with pip into a venv (see README). The optional onnxruntime backend has
+       python3-onnxruntime-pip (python3-onnxruntime-gpu-pip for CUDA); pip's `.[onnx]` extra installs it too. -->
 
   <test_depend>python3-pytest</test_depend>
 
