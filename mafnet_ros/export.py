@@ -15,13 +15,13 @@ import json
 import os
 import sys
 import time
-import uuid
 import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from .cache import cache_dir, publish
 from .model import MAFNet
 
 OPSET = 18
@@ -45,25 +45,18 @@ class ExportWrapper(torch.nn.Module):
 def export_onnx(model: MAFNet, path, height: int = 256, width: int = 512, tolerance: float | None = None) -> Path:
     """Export ``model`` to ``path`` with dynamic batch-1 height and width (multiples of 32).
 
-    Written to a temporary file of its own beside ``path``, then renamed onto it: concurrent
-    exports to one path (two nodes starting) each publish a whole file. With ``tolerance``, the
+    Published whole or not at all (:func:`mafnet_ros.cache.publish`): concurrent exports to one
+    path (two nodes starting) each publish a whole file. With ``tolerance``, the
     file is published only if onnxruntime matches torch at height x width (:func:`parity_problem`);
     otherwise RuntimeError and nothing is written."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     wrapper = ExportWrapper(model).eval()
     example = (torch.rand(1, 3, height, width) * 255, torch.rand(1, 3, height, width) * 255)
     h32 = torch.export.Dim("h32", min=1, max=MAX_SIDE // 32)
     w32 = torch.export.Dim("w32", min=1, max=MAX_SIDE // 32)
     shape = {2: 32 * h32, 3: 32 * w32}
-    for stale in path.parent.glob(f"{path.name}.*.tmp"):  # left by an export killed over an hour ago
-        try:
-            if time.time() - stale.stat().st_mtime > 3600:
-                stale.unlink()
-        except OSError:
-            pass
-    tmp = path.with_name(f"{path.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp")
-    try:
+
+    def write(tmp: Path) -> None:
         with torch.no_grad():
             program = torch.onnx.export(wrapper, example, dynamic_shapes=({**shape}, {**shape}), input_names=["left", "right"],
                                         output_names=["disparity", "confidence"], opset_version=OPSET, dynamo=True,
@@ -75,10 +68,8 @@ def export_onnx(model: MAFNet, path, height: int = 256, width: int = 512, tolera
             raise RuntimeError(f"the ONNX export of the {model.config.variant!r} model is not cached: {why} "
                                f"(torch {torch.__version__}, onnxruntime {onnxruntime.__version__}); "
                                f"use backend torch")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+
+    publish(path, write)
     return path
 
 
@@ -159,8 +150,7 @@ def cache_path(model: MAFNet) -> Path:
     for k, v in {**dict(model.named_buffers()), **model.state_dict()}.items():
         digest.update(f"{k}:{v.dtype}:{tuple(v.shape)}".encode())
         digest.update(v.detach().cpu().contiguous().numpy().tobytes())
-    cache = Path(os.environ.get("MAFNET_CACHE", Path.home() / ".cache" / "mafnet_ros"))
-    return cache / f"mafnet-{model.config.variant}-{digest.hexdigest()[:16]}-opset{OPSET}.onnx"
+    return cache_dir() / f"mafnet-{model.config.variant}-{digest.hexdigest()[:16]}-opset{OPSET}.onnx"
 
 
 class OnnxRuntimeModel:

@@ -1,6 +1,7 @@
 """Shared fixtures. Tests keep torch to one thread: the machine has two cores and other work."""
 import os
 import sys
+import tempfile
 
 import pytest
 import torch
@@ -8,6 +9,10 @@ import torch
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 os.environ.setdefault("AMENT_PREFIX_PATH", sys.prefix)
 torch.set_num_threads(1)
+# The suite's own $MAFNET_CACHE, never the user's: the photos it segments once (seconds each) are read
+# back by its subprocesses (training runs, signals); removed when the run ends.
+_CACHE = tempfile.TemporaryDirectory(prefix="mafnet-test-cache-")
+os.environ["MAFNET_CACHE"] = _CACHE.name
 
 
 @pytest.fixture(scope="session")

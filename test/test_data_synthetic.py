@@ -172,6 +172,54 @@ def test_every_training_photo_loads_as_rgb():
         photo_path("pkg:nope.jpg")
 
 
+def test_photo_segmentations_are_cached_on_disk(tmp_path, monkeypatch):
+    """A photo is segmented once per cache: a new process reads the same labels from
+    $MAFNET_CACHE without segmenting; a damaged file is segmented again with a warning; a cache
+    that cannot be written only warns; other pixels are another entry."""
+    from mafnet_ros.data import synthetic as syn
+
+    real_segment_photo = syn._segment_photo
+    monkeypatch.setenv("MAFNET_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(syn, "_segment_cache", {})
+    name = "coffee.png"
+    img = _load_photo(name)
+    expected = real_segment_photo(img)
+    path = syn.segment_cache_path(name, img)
+
+    def same(seg):
+        return len(seg) == 2 and all(np.array_equal(a, b) and a.dtype == b.dtype for a, b in zip(seg, expected))
+
+    assert not path.exists()
+    assert same(syn._segments(name))
+    assert path.is_file() and path.parent == tmp_path / "cache" / "segments"
+    assert not list(path.parent.glob("*.tmp"))
+
+    monkeypatch.setattr(syn, "_segment_cache", {})  # a new process: nothing in memory, the file is read
+    monkeypatch.setattr(syn, "_segment_photo", lambda img: pytest.fail("segmented a cached photo again"))
+    assert same(syn._segments(name))
+
+    monkeypatch.setattr(syn, "_segment_photo", real_segment_photo)
+    for damage in (b"not an npz", None):
+        if damage is None:  # a readable file whose labels do not fit the photo
+            np.savez_compressed(path, labels=expected[0][:10], coarse_of=expected[1])
+        else:
+            path.write_bytes(damage)
+        monkeypatch.setattr(syn, "_segment_cache", {})
+        with pytest.warns(UserWarning, match="does not read .*segmenting the photo again"):
+            assert same(syn._segments(name))
+        monkeypatch.setattr(syn, "_segment_cache", {})
+        monkeypatch.setattr(syn, "_segment_photo", lambda img: pytest.fail("the damaged entry was not rewritten"))
+        assert same(syn._segments(name))
+        monkeypatch.setattr(syn, "_segment_photo", real_segment_photo)
+
+    (tmp_path / "a_file").write_text("not a folder")
+    monkeypatch.setenv("MAFNET_CACHE", str(tmp_path / "a_file"))
+    monkeypatch.setattr(syn, "_segment_cache", {})
+    with pytest.warns(UserWarning, match="could not cache the segmentation of coffee.png"):
+        assert same(syn._segments(name))
+    assert syn.segment_cache_path(name, img[::-1]) != syn.segment_cache_path(name, img)
+
+
 def test_real_scene():
     s = load_real_scene()
     assert s["left"].shape == s["right"].shape == (500, 741, 3) and s["disparity"].shape == (500, 741)

@@ -52,11 +52,16 @@ DataLoader workers, or on the global RNG; val samples use other streams and only
 
 from __future__ import annotations
 
+import hashlib
 import os
 import threading
+import warnings
+import zipfile
 
 import cv2
 import numpy as np
+
+from ..cache import cache_dir, publish
 
 __all__ = ["SyntheticStereo", "TRAIN_PHOTOS", "VAL_PHOTOS", "HELD_OUT", "DATA_VERSION", "load_real_scene",
            "photo_path"]
@@ -155,25 +160,79 @@ def _pyramid_level(name: str, scale: float):
     return img, level
 
 
-def _segments(name: str) -> tuple[np.ndarray, np.ndarray]:
-    """Nested segmentation of a photo, cached: (labels HxW int32 of fine-in-coarse segments, coarse id per label).
+_FELZENSZWALB = {"coarse": dict(scale=600, sigma=0.8, min_size=400), "fine": dict(scale=80, sigma=0.6, min_size=60)}
+"""The two felzenszwalb segmentations of a photo: objects (coarse) and their parts (fine)."""
 
-    felzenszwalb at scale 600 (objects) and 80 (parts); a label is one (coarse, fine) pair, so
-    every fine label lies inside exactly one coarse segment.
+
+def _segment_photo(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(labels HxW int32 of fine-in-coarse segments, coarse id per label int32) of an RGB photo.
+
+    A label is one (coarse, fine) pair, so every fine label lies inside exactly one coarse segment.
     """
+    from skimage.segmentation import felzenszwalb
+
+    coarse = felzenszwalb(img, **_FELZENSZWALB["coarse"]).astype(np.int64)
+    fine = felzenszwalb(img, **_FELZENSZWALB["fine"]).astype(np.int64)
+    pair = coarse * (int(fine.max()) + 1) + fine
+    uniq, labels = np.unique(pair, return_inverse=True)
+    coarse_of = (uniq // (int(fine.max()) + 1)).astype(np.int32)
+    return labels.reshape(img.shape[:2]).astype(np.int32), coarse_of
+
+
+def segment_cache_path(name: str, img: np.ndarray):
+    """Where :func:`_segments` keeps a photo's segmentation across processes (under
+    :func:`mafnet_ros.cache.cache_dir`): named by a digest of the pixels, the felzenszwalb
+    settings and scikit-image's version, so any change to one of them misses."""
+    import skimage
+
+    digest = hashlib.sha1()
+    for part in (skimage.__version__, repr(sorted((k, sorted(v.items())) for k, v in _FELZENSZWALB.items())),
+                 str(img.shape), str(img.dtype)):
+        digest.update(part.encode() + b"\0")
+    digest.update(np.ascontiguousarray(img).tobytes())
+    stem = "".join(c if c.isalnum() or c in ".-_" else "_" for c in name)
+    return cache_dir() / "segments" / f"{stem}-{digest.hexdigest()[:16]}.npz"
+
+
+def _read_segments(path, shape) -> tuple[np.ndarray, np.ndarray] | None:
+    """A cached segmentation, checked for the photo's shape and consistent labels; None when absent."""
+    if not os.path.isfile(path):
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            labels, coarse_of = z["labels"], z["coarse_of"]
+        if (labels.shape != tuple(shape) or labels.dtype != np.int32 or coarse_of.dtype != np.int32
+                or coarse_of.ndim != 1 or labels.min() < 0 or labels.max() >= len(coarse_of)):
+            raise ValueError(f"labels {labels.dtype} {labels.shape}, coarse_of {coarse_of.dtype} {coarse_of.shape}")
+        return labels, coarse_of
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+        warnings.warn(f"the cached photo segmentation {path} does not read ({e}); segmenting the photo again",
+                      stacklevel=3)
+        return None
+
+
+def _segments(name: str) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_segment_photo` of a photo, cached in this process and on disk (~1-3 s per photo
+    saved at every start of a process that renders photo scenes: training, its DataLoader
+    workers' parent, `mafnet eval`). A cache folder that cannot be written only warns."""
     with _cache_lock:
         seg = _segment_cache.get(name)
     if seg is not None:
         return seg
-    from skimage.segmentation import felzenszwalb
-
     img = _load_photo(name)
-    coarse = felzenszwalb(img, scale=600, sigma=0.8, min_size=400).astype(np.int64)
-    fine = felzenszwalb(img, scale=80, sigma=0.6, min_size=60).astype(np.int64)
-    pair = coarse * (int(fine.max()) + 1) + fine
-    uniq, labels = np.unique(pair, return_inverse=True)
-    coarse_of = (uniq // (int(fine.max()) + 1)).astype(np.int32)
-    seg = (labels.reshape(img.shape[:2]).astype(np.int32), coarse_of)
+    path = segment_cache_path(name, img)
+    seg = _read_segments(path, img.shape[:2])
+    if seg is None:
+        seg = _segment_photo(img)
+
+        def write(tmp):
+            with open(tmp, "wb") as f:
+                np.savez_compressed(f, labels=seg[0], coarse_of=seg[1])
+        try:
+            publish(path, write)
+        except OSError as e:
+            warnings.warn(f"could not cache the segmentation of {name} in {path.parent} ({e}); "
+                          f"set MAFNET_CACHE to a writable folder", stacklevel=2)
     with _cache_lock:
         _segment_cache[name] = seg
     return seg
@@ -503,7 +562,8 @@ class SyntheticStereo:
         return self.length
 
     def preload(self) -> "SyntheticStereo":
-        """Load and segment this split's photos now (about 1 s per photo, once per process).
+        """Load and segment this split's photos now (1-3 s per photo the first time, then read from
+        the disk cache, :func:`segment_cache_path`).
 
         Call it before creating DataLoader workers: forked workers then share the cache instead
         of each segmenting every photo again.
