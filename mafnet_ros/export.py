@@ -12,7 +12,6 @@ import argparse
 import copy
 import hashlib
 import json
-import os
 import sys
 import time
 import warnings
