@@ -4,7 +4,9 @@ The graph takes ``left``, ``right`` (B x 3 x H x W float RGB in [0, 255], H and 
 and returns ``disparity`` (D1) and ``confidence``, both B x 1 x H x W. AFFA runs through its
 matrix-product DFT (``MAFNet.set_exportable``), which equals torch.fft and, unlike it, runs in
 onnxruntime at any size. Also home of :class:`OnnxRuntimeModel`, the ``onnxruntime`` backend of
-StereoEstimator (exported on first use, checked against torch and cached).
+StereoEstimator (exported on first use, checked against torch and cached). Both export the network
+with its BatchNorm folded into the convolutions (``fuse_batchnorm``), so `mafnet export` of a
+checkpoint writes the graph the backend runs for it.
 """
 from __future__ import annotations
 
@@ -295,8 +297,12 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:
         print(f"mafnet export: cannot create {out.parent}: {exc.strerror or exc}", file=sys.stderr)
         return 1
+    from .model.layers import fuse_batchnorm
+
     t0 = time.perf_counter()
-    path = export_onnx(model, args.out, args.height, args.width)
+    # BatchNorm folded as StereoEstimator folds it: the graph the onnxruntime backend runs, byte for
+    # byte its cache entry (cache_path) for these weights; checked against the unfolded network
+    path = export_onnx(fuse_batchnorm(copy.deepcopy(model).eval()), args.out, args.height, args.width)
     print(f"exported {path} in {time.perf_counter() - t0:.1f} s (opset {OPSET}, dynamic height and width)")
     rows = check_parity(model, path, sizes)
     for r in rows:

@@ -1,5 +1,6 @@
 """Shared fixtures. Tests keep torch to one thread: the machine has two cores and other work."""
 import os
+import subprocess
 import sys
 import tempfile
 
@@ -28,11 +29,29 @@ def random_checkpoint(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
-def onnx_cache(tmp_path_factory):
-    """One ``$MAFNET_CACHE`` for the tests that run ``random_checkpoint`` with the onnxruntime
-    backend (bench's onnxruntime rows, the backend parity test, the node's): the first exports it
-    (minutes on a slow CPU), the others open that cached file."""
-    return tmp_path_factory.mktemp("mafnet_cache")
+def cli_export(random_checkpoint, tmp_path_factory):
+    """`mafnet export` of ``random_checkpoint`` as a user runs it (small sizes to stay fast), its
+    ``--out`` the file under which the onnxruntime backend looks that model up in a
+    ``$MAFNET_CACHE`` of its own: (that folder, the file, the command's result)."""
+    from mafnet_ros.export import cache_path
+    from mafnet_ros.inference import StereoEstimator
+
+    cache = tmp_path_factory.mktemp("mafnet_cache")
+    with pytest.MonkeyPatch.context() as m:
+        m.setenv("MAFNET_CACHE", str(cache))
+        path = cache_path(StereoEstimator.load(random_checkpoint, device="cpu").model)
+    r = subprocess.run([sys.executable, "-m", "mafnet_ros.cli", "export", "--out", str(path), "--checkpoint",
+                        str(random_checkpoint), "--height", "64", "--width", "128", "--check-sizes", "64x128,96x160"],
+                       capture_output=True, text=True, timeout=900)
+    return cache, path, r
+
+
+@pytest.fixture(scope="session")
+def onnx_cache(cli_export):
+    """The ``$MAFNET_CACHE`` for the tests that run ``random_checkpoint`` with the onnxruntime
+    backend (bench's onnxruntime rows, the backend parity test, the node's): it holds
+    `mafnet export`'s file (:func:`cli_export`), so none of them exports again (minutes here)."""
+    return cli_export[0]
 
 
 def pytest_collection_modifyitems(config, items):

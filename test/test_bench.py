@@ -146,7 +146,7 @@ def test_onnxruntime_on_cuda_only_with_a_gpu_provider(monkeypatch):
 @pytest.fixture(scope="module")
 def onnx_report(tmp_path_factory, random_checkpoint, onnx_cache):
     """onnxruntime's rows at two sizes, the larger first, with precisions it does not run asked for
-    (``random_checkpoint`` in the shared ``onnx_cache``: one export for this module and the others)."""
+    (``random_checkpoint`` in the shared ``onnx_cache``, which holds `mafnet export`'s file of it)."""
     out = tmp_path_factory.mktemp("bench_ort")
     with pytest.MonkeyPatch.context() as m:
         m.setenv("MAFNET_CACHE", str(onnx_cache))

@@ -22,12 +22,9 @@ from mafnet_ros.model import MAFNet, MAFNetConfig
 
 
 @pytest.fixture(scope="module")
-def exported(random_checkpoint, tmp_path_factory):
-    """`mafnet export` as a user runs it (small sizes to stay fast): its file and what it printed."""
-    path = tmp_path_factory.mktemp("onnx") / "m.onnx"
-    r = subprocess.run([sys.executable, "-m", "mafnet_ros.cli", "export", "--out", str(path), "--checkpoint",
-                        str(random_checkpoint), "--height", "64", "--width", "128", "--check-sizes", "64x128,96x160"],
-                       capture_output=True, text=True, timeout=600)
+def exported(cli_export):
+    """`mafnet export` as a user runs it (conftest's ``cli_export``): its file and what it printed."""
+    _, path, r = cli_export
     return path, r
 
 
@@ -74,6 +71,8 @@ def test_onnxruntime_backend_matches_torch_backend(random_checkpoint, onnx_cache
     right = np.roll(left, -4, 1)
     torch_estimator = StereoEstimator.load(random_checkpoint, device="cpu")
     a = torch_estimator.predict(left, right)
+    # the cache holds `mafnet export`'s file of this checkpoint (conftest): the backend runs that graph
+    monkeypatch.setattr(export, "export_onnx", lambda *a, **kw: pytest.fail("`mafnet export` wrote another graph"))
     b = StereoEstimator.load(random_checkpoint, device="cpu", backend="onnxruntime").predict(left, right)
     both = np.isfinite(a) & np.isfinite(b)
     assert both.mean() > 0.5 * np.isfinite(a).mean()
