@@ -5,7 +5,7 @@ and returns ``disparity`` (D1) and ``confidence``, both B x 1 x H x W. AFFA runs
 matrix-product DFT (``MAFNet.set_exportable``), which equals torch.fft and, unlike it, runs in
 onnxruntime at any size. Also home of :class:`OnnxRuntimeModel`, the ``onnxruntime`` backend of
 StereoEstimator (exported on first use, checked against torch and cached). Both export the network
-with its BatchNorm folded into the convolutions (``fuse_batchnorm``), so `mafnet export` of a
+with its BatchNorm folded into the convolutions (``folded_copy``), so `mafnet export` of a
 checkpoint writes the graph the backend runs for it.
 """
 from __future__ import annotations
@@ -297,12 +297,12 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:
         print(f"mafnet export: cannot create {out.parent}: {exc.strerror or exc}", file=sys.stderr)
         return 1
-    from .model.layers import fuse_batchnorm
+    from .model.layers import folded_copy
 
     t0 = time.perf_counter()
     # BatchNorm folded as StereoEstimator folds it: the graph the onnxruntime backend runs, byte for
     # byte its cache entry (cache_path) for these weights; checked against the unfolded network
-    path = export_onnx(fuse_batchnorm(copy.deepcopy(model).eval()), args.out, args.height, args.width)
+    path = export_onnx(folded_copy(model), args.out, args.height, args.width)
     print(f"exported {path} in {time.perf_counter() - t0:.1f} s (opset {OPSET}, dynamic height and width)")
     rows = check_parity(model, path, sizes)
     for r in rows:

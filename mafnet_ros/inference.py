@@ -6,7 +6,6 @@ backend, and marking invalid pixels with NaN.
 """
 from __future__ import annotations
 
-import copy
 import threading
 import time
 from importlib import resources
@@ -20,7 +19,7 @@ import torch.nn.functional as F
 from .checkpoint import load_checkpoint
 from .memory import retain_freed_memory
 from .model import MAFNet
-from .model.layers import fuse_batchnorm
+from .model.layers import folded_copy
 
 DEFAULT_WEIGHTS = "weights/mafnet.pt"
 BACKENDS = ("torch", "onnxruntime")
@@ -245,7 +244,7 @@ class StereoEstimator:
         if self.device.type == "cpu":
             retain_freed_memory()
         self.precision = precision
-        self.model = fuse_batchnorm(copy.deepcopy(model).eval()).to(self.device, memory_format=torch.channels_last)
+        self.model = folded_copy(model).to(self.device, memory_format=torch.channels_last)
         if self.device.type == "cuda":
             torch.backends.cudnn.benchmark = True
         self.config = model.config

@@ -119,3 +119,12 @@ def fuse_batchnorm(model: nn.Module) -> nn.Module:
                 fused = fuse_conv_bn_eval(conv, bn, transpose=isinstance(conv, nn.ConvTranspose2d))
                 seq._modules[prev], seq._modules[name] = fused, nn.Identity()
     return model
+
+
+def folded_copy(model: nn.Module) -> nn.Module:
+    """An eval-mode copy of ``model`` with its BatchNorm folded (:func:`fuse_batchnorm`); the
+    caller's model is untouched. The network StereoEstimator runs and `mafnet export` writes:
+    one function, so that both give the same weights (the ONNX cache key, ``export.cache_path``)."""
+    import copy
+
+    return fuse_batchnorm(copy.deepcopy(model).eval())
