@@ -38,10 +38,15 @@ class ReLU6(nn.ReLU6):
     measured on the 2-core Xeon (bf16, channels-last): the in-place op's backward after a BatchNorm
     costs ~10% more (19.6 vs 17.5 ms per BatchNorm + ReLU6 at 8x384x32x64; a training step 0.60 ->
     0.56 s with it), while inference is ~10% faster in place (384x1248 fp32: 620-660 vs 710-720 ms).
+    Out of place while exporting (``torch.compiler.is_exporting``): torch.export functionalizes each
+    in-place op with symbolic shapes, slowly: `mafnet export` of the shipped weights at 64x128 took
+    146 s in place, 82-109 s out of place (2-core EPYC, a training run beside it); the ONNX graph is
+    the same (Clip), and so are its outputs.
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return nn.functional.relu6(x, inplace=not torch.is_grad_enabled())
+        inplace = not torch.is_grad_enabled() and not torch.compiler.is_exporting()
+        return nn.functional.relu6(x, inplace=inplace)
 
 
 class ConvBNAct(nn.Sequential):
