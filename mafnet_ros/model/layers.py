@@ -40,8 +40,8 @@ class ReLU6(nn.ReLU6):
     0.56 s with it), while inference is ~10% faster in place (384x1248 fp32: 620-660 vs 710-720 ms).
     Out of place while exporting (``torch.compiler.is_exporting``): torch.export functionalizes each
     in-place op with symbolic shapes, slowly: `mafnet export` of the shipped weights at 64x128 took
-    146 s in place, 82-109 s out of place (2-core EPYC, a training run beside it); the ONNX graph is
-    the same (Clip), and so are its outputs.
+    124 s in place, 89 s out of place (2-core EPYC, cores free); the ONNX graph is the same (Clip),
+    and so are its outputs.
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
