@@ -1,5 +1,6 @@
 """MAFNet network: shapes, gradients, parameter counts (Table I), AFFA, AAHF, cost volume."""
 import math
+from unittest import mock
 
 import pytest
 import torch
@@ -257,7 +258,7 @@ def test_strided_depthwise_conv_trains_in_fp32_under_cpu_autocast():
     assert list(ConvBNAct(8, 8, 3, 2, groups=8).state_dict()) == list(ConvBNAct(8, 8, 3, 1, groups=8).state_dict())
 
 
-def test_relu6_is_in_place_only_without_gradients():
+def test_relu6_is_in_place_only_in_inference_not_training_or_export():
     from mafnet_ros.model.layers import ReLU6
 
     x = torch.linspace(-3, 9, 50)
@@ -271,3 +272,7 @@ def test_relu6_is_in_place_only_without_gradients():
     assert torch.equal(out, want) and out.data_ptr() != t.data_ptr() and torch.equal(t, x)  # training: a new tensor
     out.sum().backward()
     assert torch.equal(z.grad, ((x > 0) & (x < 6)).float())
+    with torch.no_grad(), mock.patch("torch.compiler.is_exporting", return_value=True):
+        y = x.clone()
+        out = ReLU6()(y)
+        assert torch.equal(out, want) and out.data_ptr() != y.data_ptr() and torch.equal(y, x)  # exporting: a new tensor
