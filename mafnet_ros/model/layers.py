@@ -1,6 +1,8 @@
 """Small building blocks shared by the backbone, the aggregation and the upsampling head."""
 from __future__ import annotations
 
+import copy
+
 import torch
 from torch import nn
 
@@ -130,6 +132,4 @@ def folded_copy(model: nn.Module) -> nn.Module:
     """An eval-mode copy of ``model`` with its BatchNorm folded (:func:`fuse_batchnorm`); the
     caller's model is untouched. The network StereoEstimator runs and `mafnet export` writes:
     one function, so that both give the same weights (the ONNX cache key, ``export.cache_path``)."""
-    import copy
-
     return fuse_batchnorm(copy.deepcopy(model).eval())
