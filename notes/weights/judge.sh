@@ -2,6 +2,7 @@
 # Judge a finished training stage against the shipped weights (issue 3), ~1-2 min on 2 free cores:
 #   bash notes/weights/judge.sh RUN STAGE VERSION "COMMAND"   e.g.
 #   bash notes/weights/judge.sh /work/runs/stage10 10 0.9 "mafnet train --preset synthetic-cpu --init <v0.8> --seed 9 --lr 2e-4 --cpu-bf16 --steps 8000 --val-every 500"
+# RUN may also be a checkpoint file (e.g. `mafnet average`'s output): judged as it is.
 # Writes the candidate /tmp/judge/cand.pt and `mafnet eval` of candidate (with OpenCV) and shipped
 # weights on the three sets the model card reports, plus the real scene --dense; compare
 # /tmp/judge/cand/*/results.md with /tmp/judge/shipped/*/results.md. If better on the synthetic
@@ -12,7 +13,7 @@ RUN=$1 STAGE=$2 VERSION=$3 COMMAND=$4
 PY=.venv/bin/python
 J=/tmp/judge
 rm -rf $J && mkdir -p $J
-$PY notes/weights/ship.py "$RUN" $J/cand.pt "$STAGE" "$VERSION" "$COMMAND"
+if [ -f "$RUN" ]; then cp "$RUN" $J/cand.pt; else $PY notes/weights/ship.py "$RUN" $J/cand.pt "$STAGE" "$VERSION" "$COMMAND"; fi
 cp mafnet_ros/weights/mafnet.pt $J/shipped.pt
 for n in synthetic-photo synthetic-layered real-motorcycle; do
   $PY -m mafnet_ros.cli eval --dataset $n --checkpoint $J/cand.pt --out $J/cand/$n

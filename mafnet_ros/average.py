@@ -1,0 +1,143 @@
+"""`mafnet average CKPT CKPT ... --out FILE`: one network from the weights of several.
+
+A uniform average of checkpoints of the same architecture along one training trajectory (the
+stages of a run, or a run's last few ``step_*.pt``): stochastic weight averaging (Izmailov et al.,
+"Averaging Weights Leads to Wider Optima and Better Generalization", UAI 2018) and, for runs
+fine-tuned from one network, a "model soup" (Wortsman et al., ICML 2022). Not in the MAFNet paper;
+it changes no layer, only which weights the network holds. How v1.6 of the shipped weights was
+made (model card).
+
+The BatchNorm running statistics of an average are not the statistics of the averaged network.
+``--bn-batches N`` re-estimates them as SWA does (its ``update_bn``): reset, then a cumulative
+average over N training batches, forward passes only, drawn as the first checkpoint's training run
+drew them (its ``train_config``: datasets, crop, batch size, augmentation) with a seed of your own.
+Without it the running statistics are averaged like the weights.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint, unwrap
+
+
+def average_weights(models: list[torch.nn.Module]) -> dict:
+    """The uniform mean of ``models``' floating-point state (weights and BatchNorm running stats);
+    integer buffers (BatchNorm's ``num_batches_tracked``) are taken from the first."""
+    states = [unwrap(m).state_dict() for m in models]
+    return {k: torch.stack([s[k].float() for s in states]).mean(0) if v.is_floating_point() else v.clone()
+            for k, v in states[0].items()}
+
+
+def average_checkpoints(paths: list) -> tuple[torch.nn.Module, list[dict]]:
+    """Load ``paths`` (the same model config each) and return (the averaged MAFNet, their metadata).
+    Raises CheckpointError for an unreadable file or a config that differs from the first's."""
+    if not paths:
+        raise ValueError("average needs at least one checkpoint")
+    loaded = [load_checkpoint(p) for p in paths]
+    first = loaded[0][0].config.to_dict()
+    for path, (model, _) in zip(paths[1:], loaded[1:]):
+        cfg = model.config.to_dict()
+        if cfg != first:
+            diff = ", ".join(f"{k} {first.get(k)!r} vs {cfg.get(k)!r}" for k in sorted(first.keys() | cfg.keys())
+                             if first.get(k) != cfg.get(k))
+            raise CheckpointError(f"{path} is another network than {paths[0]} ({diff}): only checkpoints of one "
+                                  f"architecture can be averaged")
+    model = loaded[0][0]
+    model.load_state_dict(average_weights([m for m, _ in loaded]))
+    return model, [meta for _, meta in loaded]
+
+
+@torch.no_grad()
+def reestimate_batchnorm(model: torch.nn.Module, dataset, batches: int, batch_size: int) -> torch.nn.Module:
+    """Replace every BatchNorm's running mean and variance by their cumulative average over
+    ``batches`` batches of ``dataset`` (items ``0 .. batches * batch_size - 1``, dicts with "left" and
+    "right" CHW tensors), the network in training mode without gradients; returns it in eval mode
+    with its momenta restored. Only the running statistics change."""
+    bns = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    momenta = [bn.momentum for bn in bns]
+    for bn in bns:
+        bn.reset_running_stats()
+        bn.momentum = None  # cumulative moving average: each batch counts equally
+    model.train()
+    for b in range(batches):
+        items = [dataset[b * batch_size + j] for j in range(batch_size)]
+        model(torch.stack([s["left"] for s in items]), torch.stack([s["right"] for s in items]))
+    for bn, momentum in zip(bns, momenta):
+        bn.momentum = momentum
+    return model.eval()
+
+
+def batchnorm_data(train_config: dict, seed: int, root: str | None):
+    """The training data a run's ``train_config`` describes, drawn with ``seed`` (a seed the run did
+    not use draws scenes it never saw)."""
+    from .train import TrainConfig, build_training_data
+
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    cfg = TrainConfig(**{k: v for k, v in train_config.items() if k in known})
+    cfg.seed = seed
+    if root is not None:
+        cfg.root = root
+    return build_training_data(cfg), cfg.batch_size
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="mafnet average", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog="\n\n".join(__doc__.split("\n\n")[1:]))
+    p.add_argument("checkpoints", nargs="+", metavar="CKPT", help="checkpoints of one architecture (last.pt, step_*.pt, shipped files)")
+    p.add_argument("--out", required=True, help="the averaged checkpoint to write")
+    p.add_argument("--bn-batches", type=int, default=0,
+                   help="re-estimate BatchNorm statistics on this many training batches (0: average them)")
+    p.add_argument("--bn-seed", type=int, default=None,
+                   help="seed of those batches (required with --bn-batches; use one the runs did not train on)")
+    p.add_argument("--root", default=None, help="dataset root(s) for those batches, if moved since training")
+    p.add_argument("--full-precision", action="store_true", help="store float32 (default: fp16, as shipped)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.bn_batches < 0:
+        print("mafnet average: --bn-batches must be >= 0", file=sys.stderr)
+        return 2
+    if args.bn_batches and args.bn_seed is None:
+        print("mafnet average: --bn-batches needs --bn-seed (a seed the averaged runs did not train on)", file=sys.stderr)
+        return 2
+    try:
+        model, metas = average_checkpoints(args.checkpoints)
+    except CheckpointError as e:
+        print(f"mafnet average: {e}", file=sys.stderr)
+        return 2
+    bn = "averaged"
+    if args.bn_batches:
+        train_config = metas[0].get("train_config")
+        if not isinstance(train_config, dict):
+            print(f"mafnet average: {args.checkpoints[0]} does not say what it was trained on (no train_config), "
+                  f"so --bn-batches has no data to draw: put a `mafnet train` checkpoint first", file=sys.stderr)
+            return 2
+        try:
+            data, batch_size = batchnorm_data(train_config, args.bn_seed, args.root)
+        except (FileNotFoundError, ValueError, SystemExit) as e:
+            print(f"mafnet average: cannot build the training data of {args.checkpoints[0]}: {e}", file=sys.stderr)
+            return 2
+        t0 = time.perf_counter()
+        reestimate_batchnorm(model, data, args.bn_batches, batch_size)
+        bn = (f"re-estimated on {args.bn_batches} batches of {batch_size} ({', '.join(train_config['datasets'])}, "
+              f"seed {args.bn_seed}) in {time.perf_counter() - t0:.0f} s")
+    metadata = {"averaged_from": [str(p) for p in args.checkpoints], "batchnorm_statistics": bn,
+                "note": f"uniform average of {len(args.checkpoints)} checkpoints (mafnet average)"}
+    if isinstance(metas[0].get("train_config"), dict):
+        metadata["train_config"] = metas[0]["train_config"]
+    out = save_checkpoint(model, args.out, metadata=metadata, half=not args.full_precision)
+    print(f"averaged {len(args.checkpoints)} checkpoints, BatchNorm statistics {bn}: {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
