@@ -10,20 +10,22 @@ made (model card).
 The BatchNorm running statistics of an average are not the statistics of the averaged network.
 ``--bn-batches N`` re-estimates them as SWA does (its ``update_bn``): reset, then a cumulative
 average over N training batches, forward passes only, drawn as the first checkpoint's training run
-drew them (its ``train_config``: datasets, crop, batch size, augmentation) with a seed of your own.
+drew its first N (its ``train_config``: datasets and their weights, crop, batch size, augmentation;
+`mafnet_ros.train.StepSampler`) under a seed of your own.
 Without it the running statistics are averaged like the weights.
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import sys
 import time
 from pathlib import Path
 
 import torch
 
-from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint, unwrap
+from .checkpoint import CheckpointError, load_checkpoint, read_checkpoint, save_checkpoint, unwrap
 
 
 def average_weights(models: list[torch.nn.Module]) -> dict:
@@ -54,43 +56,66 @@ def average_checkpoints(paths: list) -> tuple[torch.nn.Module, list[dict]]:
 
 
 @torch.no_grad()
-def reestimate_batchnorm(model: torch.nn.Module, dataset, batches: int, batch_size: int) -> torch.nn.Module:
+def reestimate_batchnorm(model: torch.nn.Module, dataset, batches) -> torch.nn.Module:
     """Replace every BatchNorm's running mean and variance by their cumulative average over
-    ``batches`` batches of ``dataset`` (items ``0 .. batches * batch_size - 1``, dicts with "left" and
-    "right" CHW tensors), the network in training mode without gradients; returns it in eval mode
-    with its momenta restored. Only the running statistics change."""
+    ``batches`` (lists of keys of ``dataset``, whose items are dicts with "left" and "right" CHW
+    tensors), the network in training mode without gradients; returns it in eval mode with its
+    momenta restored. Only the running statistics change."""
     bns = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
     momenta = [bn.momentum for bn in bns]
     for bn in bns:
         bn.reset_running_stats()
         bn.momentum = None  # cumulative moving average: each batch counts equally
     model.train()
-    for b in range(batches):
-        items = [dataset[b * batch_size + j] for j in range(batch_size)]
+    for keys in batches:
+        items = [dataset[k] for k in keys]
         model(torch.stack([s["left"] for s in items]), torch.stack([s["right"] for s in items]))
     for bn, momentum in zip(bns, momenta):
         bn.momentum = momentum
     return model.eval()
 
 
-def batchnorm_data(train_config: dict, seed: int, root: str | None):
-    """The training data a run's ``train_config`` describes, drawn with ``seed`` (a seed the run did
-    not use draws scenes it never saw)."""
-    from .train import TrainConfig, build_training_data
+def batchnorm_data(train_config: dict, seed: int, root: str | None, batches: int):
+    """The training data a run's ``train_config`` describes and the keys of its first ``batches``
+    batches as that run's sampler draws them, under ``seed`` instead of the run's (on synthetic
+    data, a seed no run used draws scenes none saw): (dataset, list of key lists)."""
+    from torch.utils.data import ConcatDataset
+
+    from .train import StepSampler, TrainConfig, build_training_data
 
     known = {f.name for f in dataclasses.fields(TrainConfig)}
     cfg = TrainConfig(**{k: v for k, v in train_config.items() if k in known})
     cfg.seed = seed
     if root is not None:
         cfg.root = root
-    return build_training_data(cfg), cfg.batch_size
+    data = build_training_data(cfg)
+    parts = data.base.datasets if isinstance(data.base, ConcatDataset) else [data.base]
+    sampler = StepSampler(len(data), cfg.batch_size, 1, 0, seed, 0, batches, part_lengths=[len(d) for d in parts],
+                          weights=cfg.dataset_weights)
+    return data, list(sampler)
+
+
+def describe(path) -> dict:
+    """What the output's metadata says of one input: its path and sha256, and its version (a shipped
+    file) or its run, seed, step and wall time (a training checkpoint)."""
+    payload = read_checkpoint(path)
+    meta, train = payload.get("metadata", {}), payload.get("train_config")
+    entry = {"path": str(path), "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest()}
+    if meta.get("version"):
+        entry["version"] = meta["version"]
+    if "step" in payload and isinstance(train, dict):
+        entry.update(run=train.get("out"), seed=train.get("seed"), step=payload["step"],
+                     wall_time_s=meta.get("wall_time_s"))
+    return entry
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mafnet average", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog="\n\n".join(__doc__.split("\n\n")[1:]))
-    p.add_argument("checkpoints", nargs="+", metavar="CKPT", help="checkpoints of one architecture (last.pt, step_*.pt, shipped files)")
+    p.add_argument("checkpoints", nargs="+", metavar="CKPT",
+                   help="checkpoints of one architecture (last.pt, step_*.pt, shipped files); the first one's "
+                        "train_config gives --bn-batches its data")
     p.add_argument("--out", required=True, help="the averaged checkpoint to write")
     p.add_argument("--bn-batches", type=int, default=0,
                    help="re-estimate BatchNorm statistics on this many training batches (0: average them)")
@@ -117,24 +142,30 @@ def main(argv: list[str] | None = None) -> int:
     bn = "averaged"
     if args.bn_batches:
         train_config = metas[0].get("train_config")
-        if not isinstance(train_config, dict):
+        if not isinstance(train_config, dict) or not train_config.get("datasets"):
             print(f"mafnet average: {args.checkpoints[0]} does not say what it was trained on (no train_config), "
-                  f"so --bn-batches has no data to draw: put a `mafnet train` checkpoint first", file=sys.stderr)
-            return 2
-        try:
-            data, batch_size = batchnorm_data(train_config, args.bn_seed, args.root)
-        except (FileNotFoundError, ValueError, SystemExit) as e:
-            print(f"mafnet average: cannot build the training data of {args.checkpoints[0]}: {e}", file=sys.stderr)
+                  f"so --bn-batches has no data to draw: put first one that does (`mafnet train`'s, or the shipped weights)", file=sys.stderr)
             return 2
         t0 = time.perf_counter()
-        reestimate_batchnorm(model, data, args.bn_batches, batch_size)
-        bn = (f"re-estimated on {args.bn_batches} batches of {batch_size} ({', '.join(train_config['datasets'])}, "
+        try:
+            data, batches = batchnorm_data(train_config, args.bn_seed, args.root, args.bn_batches)
+            reestimate_batchnorm(model, data, batches)
+        except (FileNotFoundError, ValueError, KeyError, OSError, SystemExit) as e:
+            print(f"mafnet average: cannot draw the training data of {args.checkpoints[0]} "
+                  f"({', '.join(train_config['datasets'])}; --root to point at a moved dataset): {e}", file=sys.stderr)
+            return 2
+        bn = (f"re-estimated on {args.bn_batches} batches of {len(batches[0])} ({', '.join(train_config['datasets'])}, "
               f"seed {args.bn_seed}) in {time.perf_counter() - t0:.0f} s")
-    metadata = {"averaged_from": [str(p) for p in args.checkpoints], "batchnorm_statistics": bn,
+    metadata = {"averaged_from": [describe(p) for p in args.checkpoints],
+                "batchnorm_statistics": bn, "bn_seed": args.bn_seed if args.bn_batches else None,
                 "note": f"uniform average of {len(args.checkpoints)} checkpoints (mafnet average)"}
     if isinstance(metas[0].get("train_config"), dict):
         metadata["train_config"] = metas[0]["train_config"]
-    out = save_checkpoint(model, args.out, metadata=metadata, half=not args.full_precision)
+    try:
+        out = save_checkpoint(model, args.out, metadata=metadata, half=not args.full_precision)
+    except OSError as e:
+        print(f"mafnet average: cannot write {args.out}: {e}", file=sys.stderr)
+        return 2
     print(f"averaged {len(args.checkpoints)} checkpoints, BatchNorm statistics {bn}: {out}")
     return 0
 

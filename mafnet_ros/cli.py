@@ -14,7 +14,7 @@ SUBCOMMANDS = {
     "predict": ("mafnet_ros.predict", "one image pair to disparity (.pfm/.npy/.png) plus a colour preview"),
     "export": ("mafnet_ros.export", "ONNX export, checked against torch"),
     "train": ("mafnet_ros.train", "train MAFNet (synthetic data, Scene Flow, KITTI)"),
-    "average": ("mafnet_ros.average", "average checkpoints' weights (SWA), BatchNorm statistics re-estimated"),
+    "average": ("mafnet_ros.average", "average checkpoints' weights (SWA), optionally re-estimating BatchNorm statistics"),
     "eval": ("mafnet_ros.evaluate", "benchmark evaluation with OpenCV SGBM / StereoBM baselines"),
     "bench": ("mafnet_ros.bench", "latency and throughput, side by side with OpenCV"),
     "replay": ("mafnet_ros.ros.replay", "run every stereo frame of a rosbag2 MCAP bag through the node's pipeline"),

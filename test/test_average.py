@@ -34,7 +34,7 @@ def two_checkpoints(tmp_path_factory):
     d = tmp_path_factory.mktemp("avg")
     train_config = json_ready(dataclasses.asdict(TrainConfig(**TINY_DATA)))
     paths = []
-    for seed in (1, 2):
+    for seed in (1, 4):  # num_batches_tracked 2 and 5: their mean (3.5) would not truncate to the first's
         p = d / f"s{seed}.pt"
         save_checkpoint(seeded(seed), p, metadata={"version": str(seed)}, train_config=train_config)
         paths.append(p)
@@ -56,7 +56,7 @@ def test_average_is_the_mean_of_each_float_tensor(two_checkpoints):
         torch.testing.assert_close(got[k], (a[k] + b[k]) / 2, rtol=0, atol=1e-7)
     counts = [k for k in a if k.endswith("num_batches_tracked")]
     assert counts and all(int(got[k]) == int(a[k]) == 2 for k in counts)  # the first's, not a mean
-    assert [m["version"] for m in metas] == ["1", "2"]
+    assert [m["version"] for m in metas] == ["1", "4"]
     assert average_weights([seeded(3)]).keys() == seeded(3).state_dict().keys()
 
 
@@ -73,13 +73,13 @@ def test_batchnorm_statistics_are_the_average_over_the_batches(two_checkpoints):
     """The first BatchNorm's re-estimated running mean/var equal the mean over the batches of its
     input's per-batch channel mean / unbiased variance, computed here from a forward hook."""
     model = seeded(1)
-    data, batch_size = batchnorm_data(read_checkpoint(two_checkpoints[0])["train_config"], seed=9, root=None)
-    assert batch_size == 2
+    data, batches = batchnorm_data(read_checkpoint(two_checkpoints[0])["train_config"], seed=9, root=None, batches=3)
+    assert len(batches) == 3 and all(len(b) == 2 for b in batches)  # the run's batch size
     bn = next(m for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d))
     seen = []
     hook = bn.register_forward_hook(lambda mod, inp, out: seen.append(inp[0].detach().clone()))
     weights = {k: v.clone() for k, v in model.state_dict().items() if "running" not in k and "num_batches" not in k}
-    reestimate_batchnorm(model, data, batches=3, batch_size=batch_size)
+    reestimate_batchnorm(model, data, batches)
     hook.remove()
     assert len(seen) == 3 and not model.training and bn.momentum == 0.1
     means = torch.stack([x.mean((0, 2, 3)) for x in seen]).mean(0)
@@ -91,13 +91,30 @@ def test_batchnorm_statistics_are_the_average_over_the_batches(two_checkpoints):
             assert torch.equal(v, weights[k]), k
 
 
+def test_batches_are_drawn_as_the_run_drew_them():
+    """The run's sampler under the new seed: a permutation (not items 0, 1, 2, ...), and with
+    dataset weights only the datasets that have weight."""
+    cfg = {**json_ready(dataclasses.asdict(TrainConfig(**TINY_DATA))), "datasets": ["synthetic-mixed"] * 2,
+           "dataset_weights": [0.0, 1.0]}
+    data, batches = batchnorm_data(cfg, seed=3, root=None, batches=4)
+    first = len(data.base.datasets[0])
+    keys = [k for b in batches for k in b]
+    assert len(keys) == 8 and all(k % len(data) >= first for k in keys)
+    plain = batchnorm_data({**cfg, "datasets": ["synthetic-mixed"], "dataset_weights": []}, seed=3, root=None, batches=4)[1]
+    assert sorted(k for b in plain for k in b) != list(range(8))
+    assert plain != batchnorm_data({**cfg, "datasets": ["synthetic-mixed"], "dataset_weights": []}, seed=4, root=None,
+                                   batches=4)[1]
+
+
 def test_cli_writes_an_fp16_average_that_loads(two_checkpoints, tmp_path, capsys):
     out = tmp_path / "avg.pt"
     assert main([*map(str, two_checkpoints), "--out", str(out), "--bn-batches", "2", "--bn-seed", "9"]) == 0
     assert "re-estimated on 2 batches of 2 (synthetic-mixed, seed 9)" in capsys.readouterr().out
     payload = read_checkpoint(out)
     assert all(v.dtype == torch.float16 for v in payload["state_dict"].values() if v.is_floating_point())
-    assert payload["metadata"]["averaged_from"] == [str(p) for p in two_checkpoints]
+    sources = payload["metadata"]["averaged_from"]
+    assert [e["path"] for e in sources] == [str(p) for p in two_checkpoints] and [e["version"] for e in sources] == ["1", "4"]
+    assert all(len(e["sha256"]) == 64 for e in sources) and payload["metadata"]["bn_seed"] == 9
     assert payload["metadata"]["train_config"]["seed"] == 5  # the run's, not the BN seed
     model, _ = load_checkpoint(out)
     x = torch.rand(1, 3, 64, 128) * 255

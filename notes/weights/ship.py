@@ -6,10 +6,10 @@ RUN: the run directory (last.pt, config.yaml); OUT: where to write (a candidate 
 /tmp/cand.pt; mafnet_ros/weights/mafnet.pt once judged better); EVALDIR: judge.sh's folder of
 the candidate's `mafnet eval` results, whose summaries become the metadata's metrics.
 
-RUN may instead be a `mafnet average` file (v1.6 on): its ``averaged_from`` training checkpoints
-(the ones holding a ``step``) count as stages run one after another from the shipped file (each the
-last.pt of a stage that started from the one before), so their steps and wall times are added;
-COMMAND is then the `mafnet average` command line and STAGE a label such as "17-18 averaged".
+RUN may instead be a `mafnet average` file (v1.6 on): of its ``averaged_from`` training
+checkpoints, the latest of each run counts as a stage run after the shipped file (v1.6: stages 17
+and 18, 18 started from 17's last.pt), so those steps and wall times are added (several files of
+one run count once); COMMAND is then the `mafnet average` command line and STAGE a label.
 """
 import json, sys, yaml
 from pathlib import Path
@@ -21,13 +21,17 @@ prev = read_checkpoint("mafnet_ros/weights/mafnet.pt")["metadata"]
 meta = dict(prev)
 if run.is_file():  # a `mafnet average` output
     model, ameta = load_checkpoint(run)
-    stages = [read_checkpoint(p) for p in ameta["averaged_from"]]
-    stages = [p for p in stages if "step" in p]
-    steps = sum(p["step"] for p in stages)
+    runs = {}
+    for entry in ameta["averaged_from"]:
+        if "step" in entry and entry["step"] > runs.get(entry["run"], {"step": -1})["step"]:
+            runs[entry["run"]] = entry
+    stages = sorted(runs.values(), key=lambda e: e["seed"])
+    steps = sum(e["step"] for e in stages)
     meta.update(steps=steps, steps_total=prev["steps_total"] + steps,
-                wall_time_s=round(prev["wall_time_s"] + sum(p["metadata"]["wall_time_s"] for p in stages), 1),
-                seed=[p["train_config"]["seed"] for p in stages],  # the seeds of the stages it adds
+                wall_time_s=round(prev["wall_time_s"] + sum(e["wall_time_s"] for e in stages), 1),
+                seed=[e["seed"] for e in stages],  # the seeds of the stages it adds
                 averaged_from=ameta["averaged_from"], batchnorm_statistics=ameta["batchnorm_statistics"],
+                bn_seed=ameta["bn_seed"],
                 command=prev["command"] + f"; {stage}: {command}", version=version, averaged_at_git_sha=git_sha(),
                 note="fp16 output of `mafnet average`; loads as float32")
     meta.pop("validation", None)  # the stages' own validations are not this network's
