@@ -79,9 +79,7 @@ def batchnorm_data(train_config: dict, seed: int, root: str | None, batches: int
     """The training data a run's ``train_config`` describes and the keys of its first ``batches``
     batches as that run's sampler draws them, under ``seed`` instead of the run's (on synthetic
     data, a seed no run used draws scenes none saw): (dataset, list of key lists)."""
-    from torch.utils.data import ConcatDataset
-
-    from .train import StepSampler, TrainConfig, build_training_data
+    from .train import TrainConfig, build_training_data, training_sampler
 
     known = {f.name for f in dataclasses.fields(TrainConfig)}
     cfg = TrainConfig(**{k: v for k, v in train_config.items() if k in known})
@@ -89,10 +87,7 @@ def batchnorm_data(train_config: dict, seed: int, root: str | None, batches: int
     if root is not None:
         cfg.root = root
     data = build_training_data(cfg)
-    parts = data.base.datasets if isinstance(data.base, ConcatDataset) else [data.base]
-    sampler = StepSampler(len(data), cfg.batch_size, 1, 0, seed, 0, batches, part_lengths=[len(d) for d in parts],
-                          weights=cfg.dataset_weights)
-    return data, list(sampler)
+    return data, list(training_sampler(cfg, data, 1, 0, 0, batches))
 
 
 def describe(path) -> dict:

@@ -238,6 +238,14 @@ def build_training_data(cfg: TrainConfig):
                        Augmentor(crop=tuple(cfg.crop), jpeg_prob=cfg.jpeg_prob), seed=cfg.seed)
 
 
+def training_sampler(cfg: TrainConfig, dataset, world: int, rank: int, start_step: int, end_step: int) -> "StepSampler":
+    """The `StepSampler` a run of ``cfg`` draws ``dataset`` (`build_training_data`'s) with: its seed,
+    per-rank batch and dataset weights over the parts of the concatenation."""
+    parts = dataset.base.datasets if isinstance(dataset.base, ConcatDataset) else [dataset.base]
+    return StepSampler(len(dataset), cfg.batch_size // world, world, rank, cfg.seed, start_step, end_step,
+                       part_lengths=[len(d) for d in parts], weights=cfg.dataset_weights)
+
+
 def build_validation_data(cfg: TrainConfig) -> dict:
     """Small fixed validation sets: one per synthetic family, from seeds and photos never used in
     training, and, for each benchmark trained on, ``val_samples`` pairs evenly spread over its
@@ -499,9 +507,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
 
     dataset = build_training_data(cfg)
     end = min(cfg.steps, stop_after) if stop_after else cfg.steps
-    parts = dataset.base.datasets if isinstance(dataset.base, ConcatDataset) else [dataset.base]
-    sampler = StepSampler(len(dataset), cfg.batch_size // world, world, rank, cfg.seed, step, end,
-                          part_lengths=[len(d) for d in parts], weights=cfg.dataset_weights)
+    sampler = training_sampler(cfg, dataset, world, rank, step, end)
     loader = DataLoader(dataset, batch_sampler=sampler, num_workers=cfg.workers, pin_memory=device.type == "cuda",
                         worker_init_fn=_worker_ignores_stop_signals,
                         persistent_workers=False, prefetch_factor=4 if cfg.workers else None)
