@@ -46,6 +46,8 @@ else:
                 trained_at_git_sha=yaml.safe_load((run / "config.yaml").read_text())["git_sha"],
                 version=version, train_split=payload["train_config"].get("train_split", "train"),
                 note="fp16 copy of the run's last.pt; loads as float32")
+    for k in ("averaged_from", "batchnorm_statistics", "bn_seed", "averaged_at_git_sha"):
+        meta.pop(k, None)  # a shipped average's fields (v1.6) say nothing of a run's last.pt
     if "validation" in rmeta:
         meta["validation"] = rmeta["validation"]
 if evaldir:
