@@ -31,8 +31,9 @@ from ros_helpers import camera_infos, compressed_msg, image_msg, running
 # raw, 4.67 JPEG, Bad-3 26.3% / 26.4% (offline on the 16: 5.40 px, 28.4%). v1.4 (2026-12-20): 4.81 px raw,
 # 4.26 JPEG, Bad-3 25.7% / 25.7% (offline on the 16: 5.47 px, 27.5%). v1.5 (2026-12-20): 4.89 px raw, 4.76
 # JPEG, Bad-3 26.2% / 26.3%. v1.6 (2026-12-20): 5.00 px raw, 4.66 JPEG, Bad-3 25.2% / 25.4%. v1.7
-# (2026-12-21): 6.31 px raw, 4.79 JPEG, Bad-3 25.6% / 25.9%, all from the one pair both fail (the ambiguous
-# background, pair 3: 28.3 -> 43.7 px offline; the other 11 pairs within 0.8 px of v1.6, 5 of them better).
+# (2026-12-21): 6.31 px raw, 4.79 JPEG, Bad-3 25.6% / 25.9%; the raw EPE's rise is the one pair both fail (the
+# ambiguous background, the 4th pair: 28.3 -> 43.7 px offline; of the other 11, 3 better, 3 worse by up to 1.2 px,
+# 5 level).
 # Tighten the bound when better weights ship.
 PAIRS = 12
 EPE_BOUND = 7.0
