@@ -11,7 +11,7 @@
 set -eu
 RUN=$1 STAGE=$2 VERSION=$3 COMMAND=$4
 PY=.venv/bin/python
-J=/tmp/judge
+J=${JUDGE:-/tmp/judge}  # wiped first: JUDGE=/tmp/judge_b bash notes/weights/judge.sh ... keeps an earlier judging
 rm -rf $J && mkdir -p $J
 if [ -f "$RUN" ]; then cp "$RUN" $J/cand.pt; else $PY notes/weights/ship.py "$RUN" $J/cand.pt "$STAGE" "$VERSION" "$COMMAND"; fi
 cp mafnet_ros/weights/mafnet.pt $J/shipped.pt
@@ -21,4 +21,4 @@ for n in synthetic-photo synthetic-layered real-motorcycle; do
 done
 $PY -m mafnet_ros.cli eval --dataset real-motorcycle --checkpoint $J/cand.pt --dense --baselines none --out $J/cand/real-dense
 $PY notes/weights/compare.py $J
-echo "judged: /tmp/judge/cand vs /tmp/judge/shipped"
+echo "judged: $J/cand vs $J/shipped"
