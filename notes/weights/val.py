@@ -1,0 +1,21 @@
+"""A checkpoint on a training run's own validation sets (the numbers `val.jsonl` holds for the run's steps):
+
+    .venv/bin/python notes/weights/val.py RUN CKPT      # e.g. /work/runs/stage20 mafnet_ros/weights/mafnet.pt
+
+Gives the shipped weights' score on a stage's val set (its seed differs per stage), so that a stage's
+`val.jsonl` lines read against the file it started from. ~30 s on 2 cores.
+"""
+import dataclasses
+import sys
+
+import torch
+import yaml
+
+from mafnet_ros.inference import StereoEstimator
+from mafnet_ros.train import TrainConfig, build_validation_data, validate
+
+torch.set_num_threads(2)
+saved = yaml.safe_load(open(f"{sys.argv[1]}/config.yaml"))
+names = {f.name for f in dataclasses.fields(TrainConfig)}
+cfg = TrainConfig(**{k: v for k, v in saved.items() if k in names})
+print(validate(StereoEstimator.load(sys.argv[2]).model, build_validation_data(cfg), cfg.max_disparity))
