@@ -17,7 +17,6 @@ Without it the running statistics are averaged like the weights.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import hashlib
 import sys
 import time
@@ -79,10 +78,9 @@ def batchnorm_data(train_config: dict, seed: int, root: str | None, batches: int
     """The training data a run's ``train_config`` describes and the keys of its first ``batches``
     batches as that run's sampler draws them, under ``seed`` instead of the run's (on synthetic
     data, a seed no run used draws scenes none saw): (dataset, list of key lists)."""
-    from .train import TrainConfig, build_training_data, training_sampler
+    from .train import build_training_data, config_from_saved, training_sampler
 
-    known = {f.name for f in dataclasses.fields(TrainConfig)}
-    cfg = TrainConfig(**{k: v for k, v in train_config.items() if k in known})
+    cfg = config_from_saved(train_config)
     cfg.seed = seed
     if root is not None:
         cfg.root = root

@@ -217,6 +217,13 @@ def dataset_roots(cfg: TrainConfig) -> list[tuple[str, str | None]]:
     return [(name, roots[i] if len(roots) > 1 else (roots[0] if roots else None)) for i, name in enumerate(cfg.datasets)]
 
 
+def config_from_saved(saved: dict) -> TrainConfig:
+    """The TrainConfig a saved run's config (its ``config.yaml`` or a checkpoint's ``train_config``)
+    describes; keys this version does not know (``git_sha``, ``world_size``, retired options) are dropped."""
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    return TrainConfig(**{k: v for k, v in saved.items() if k in known})
+
+
 def build_training_data(cfg: TrainConfig):
     """The mixed training set of ``cfg.datasets`` with BANet-2D augmentation."""
     from .data import Augmentor, SyntheticStereo, TrainingSet, build_dataset

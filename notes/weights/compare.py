@@ -46,5 +46,5 @@ for name in ("synthetic-photo", "synthetic-layered", "real-motorcycle", "real-de
     if (judge / "shipped" / name / "results.json").exists():
         print(row("shipped", method(judge / "shipped" / name / "results.json")))
     for prefix in ("OpenCV SGBM", "OpenCV BM"):
-        if method(cand, prefix):
-            print(row(prefix[7:], method(cand, prefix)))
+        if baseline := method(cand, prefix):
+            print(row(prefix[7:], baseline))
