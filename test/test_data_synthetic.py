@@ -86,6 +86,80 @@ def test_occlusion_mask_is_consistent():
         assert s["disparity"].dtype == np.float32
 
 
+def test_photo_segments_stay_exact_planes_inside_the_scene_range():
+    """Every photo-family disparity lies in the scene's [lo, hi] (DATA_VERSION 2: up to 5.0 px out
+    here, seed 2; it also clipped at 0, so a clipped segment no longer matched its own plane)."""
+    from mafnet_ros.data.synthetic import _sample_range
+
+    ds = SyntheticStereo(family="photo", size=(128, 256), max_disparity=96, photometric=False, seed=2, length=24)
+    for i in range(len(ds)):
+        lo, hi = _sample_range(ds.rng(i), ds.max_disparity)  # the scene's first draw, as __getitem__'s
+        d = ds[i]["disparity"]
+        assert lo <= d.min() and d.max() <= hi, (i, lo, hi, d.min(), d.max())
+
+
+def test_every_visible_left_pixel_has_its_surface_in_the_right_view():
+    """A non-occluded left pixel's match (the right pixels around x - d) shows its own surface, not a
+    farther one: the occlusion mask and the right view agree (DATA_VERSION 2: 92 pixels of scene 35
+    did not; its segments left the range by 6.5 px and were clipped at 0)."""
+    from mafnet_ros.data.synthetic import _occlusion, _sample_range
+
+    ds = SyntheticStereo(family="photo", size=(224, 384), photometric=False, seed=3, length=40)
+    for i in range(28, 40):
+        rng = ds.rng(i)
+        lo, hi = _sample_range(rng, ds.max_disparity)
+        _, _, d, d_r, hit = ds._render_photo(rng, lo, hi)
+        h, w = d.shape
+        xr = np.arange(w, dtype=np.float32)[None] - d
+        f, rows = np.floor(xr).astype(int), np.arange(h)[:, None]
+        there = np.zeros(d.shape, bool)
+        for n in (np.clip(f, 0, w - 1), np.clip(f + 1, 0, w - 1)):
+            there |= hit[rows, n] & (np.abs(d_r[rows, n] - d) < 0.6)
+        missing = ~_occlusion(d, d_r, hit) & ~there & (xr <= w - 1)
+        assert not missing.any(), (i, int(missing.sum()))
+
+
+@pytest.mark.parametrize("b", [-0.2, 0.0, 0.1, 0.25])
+def test_a_thin_layer_shows_in_every_right_view_row_whatever_its_slant(b):
+    """A 1-px pole on a plane d = a + b x: the right pixels sample it 1 / (1 - b) px apart; at every
+    sub-pixel phase each row shows it once or twice (a thin layer), never zero times (nearest
+    sampling alone skips it at b > 0). A solid layer keeps exact point sampling."""
+    from mafnet_ros.data.synthetic import _mask_in_right_view
+
+    m = np.zeros((4, 40), np.uint8)
+    m[:, 20] = 1
+    xr = np.arange(40, dtype=np.float32)
+    for phase in np.linspace(0.01, 0.98, 37, dtype=np.float32):  # no exact half-pixel ties (OpenCV rounds them to even)
+        lx = np.broadcast_to(xr / np.float32(1 - b) + phase, (4, 40)).copy()
+        ly = np.broadcast_to(np.arange(4, dtype=np.float32)[:, None], (4, 40)).copy()
+        thin = _mask_in_right_view(m, lx, ly, b, True).sum(1)
+        assert (thin >= 1).all() and (thin <= 2).all(), (b, phase, thin)
+        solid = _mask_in_right_view(m, lx, ly, b, False).sum(1)
+        assert (solid <= (1 if b >= 0 else 2)).all()  # a 1-px pole is 1 / (1 - b) px wide in the right view
+        if b <= 0:
+            np.testing.assert_array_equal(thin, solid)  # nothing widened
+
+
+def test_disocclusion_fill_is_coherent_across_rows():
+    """A hole whose edge is jagged (as photo segments' are) is filled with the background mirrored
+    about one axis: on vertical stripes the fill stays vertical stripes. Mirroring each row about its
+    own edge (DATA_VERSION 2) tore it into rows pixels apart (mean vertical step 24 here)."""
+    from mafnet_ros.data.synthetic import _fill_disocclusions
+
+    h, w = 64, 160
+    xx = np.mgrid[0:h, 0:w][1].astype(np.float32)
+    img = np.repeat((128 + 60 * np.sin(xx / 4))[..., None], 3, axis=2)
+    edge = 80 + np.random.default_rng(0).integers(-3, 4, h)  # the first background column per row
+    hit = xx >= edge[:, None]
+    hit[:, :30] = True  # the occluding object left of the hole
+    holes = ~hit
+    out = _fill_disocclusions(np.where(holes[..., None], 0, img).astype(np.float32), hit)
+    inner = holes[1:] & holes[:-1]
+    step = np.abs(np.diff(out[..., 0], axis=0))[inner]
+    assert step.mean() < 2.0, step.mean()
+    assert np.abs(out[holes] - 128).max() <= 61  # mirrored stripes, not another texture
+
+
 def test_deterministic_by_seed_and_index():
     a = SyntheticStereo(family="mixed", size=(64, 128), max_disparity=48, seed=3)
     b = SyntheticStereo(family="mixed", size=(64, 128), max_disparity=48, seed=3)

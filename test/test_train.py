@@ -13,6 +13,7 @@ import torch
 from mafnet_ros.checkpoint import CheckpointError, read_checkpoint
 from mafnet_ros.inference import cpu_has_bf16
 from mafnet_ros.data import SyntheticStereo
+from mafnet_ros.data.synthetic import DATA_VERSION
 from mafnet_ros.model import MAFNet, MAFNetConfig, loss_pixel_counts, mafnet_loss
 from mafnet_ros.train import (PRESETS, StepSampler, TrainConfig, build_parser, build_training_data,
                               build_validation_data, forget_validation_after, resolve_config, train, validate)
@@ -195,7 +196,7 @@ def test_resume_refuses_a_changed_schedule(tmp_path):
     # a run on synthetic data that this code renders differently (checkpoints before the version: 1)
     ckpt.pop("data_version")
     torch.save(ckpt, tmp_path / "r" / "last.pt")
-    with pytest.raises(SystemExit, match=r"synthetic data version 1; this code renders version 2"):
+    with pytest.raises(SystemExit, match=rf"synthetic data version 1; this code renders version {DATA_VERSION}"):
         train(TrainConfig(out=str(tmp_path / "r"), steps=2, **TINY), progress=False)
     # both: the version first (no settings would resume it; the settings' advice would mislead)
     with pytest.raises(SystemExit, match=r"synthetic data version 1"):

@@ -19,8 +19,8 @@ Two families (`SyntheticStereo(family=...)`):
   splatted (vectorised, `np.maximum.at` on a key of quantised disparity and segment id) to the two
   right pixels around x - d; the winning segment's plane then gives the exact sub-pixel source
   x = xr + d_R(xr), sampled bicubically. Disocclusions (right pixels no left pixel reaches) are
-  filled by mirroring the adjacent background texture of the same row, so holes are neither
-  blurry nor flat (a network must not learn "blur = occluded").
+  filled by mirroring the adjacent background texture about a smooth axis per hole, so holes are
+  neither blurry, flat nor streaky (a network must not learn "blur = occluded").
 
 Both: the scene is built on a canvas wider than the left image by the largest disparity, so the
 right view's right border shows real content (as a real right camera does). Per scene the
@@ -74,8 +74,10 @@ TRAIN_PHOTOS = (
     "pkg:china.jpg", "pkg:flower.jpg", "pkg:ascent.png",
 )
 # The training data stream's version: what a seed renders. A run resumes only on the version it
-# started with (`mafnet_ros.train`). 1: the 16 photos before 2026-12-17; 2: + the 3 ``pkg:`` photos.
-DATA_VERSION = 2
+# started with (`mafnet_ros.train`). 1: the 16 photos before 2026-12-17; 2: + the 3 ``pkg:`` photos;
+# 3 (2026-12-21): photo-family holes mirrored about one axis per hole (`_fill_disocclusions`), its
+# segments exactly inside [lo, hi] (`_fit_segments_to_range`), thin layers' gaps closed in the right view.
+DATA_VERSION = 3
 VAL_PHOTOS = ("coffee.png", "camera.png", "gravel.png")
 HELD_OUT = ("motorcycle_left.png", "motorcycle_right.png", "motorcycle_disp.npz")
 _SILHOUETTES = ("horse.png",)
@@ -455,6 +457,34 @@ def _fit_plane(rng, d_center, cx, cy, extent, lo, hi, slope):
     return d_center - b * cx - c * cy, b, c
 
 
+def _fit_segments_to_range(lab, a, b, c, xx, yy, cnt, sx, sy, lo, hi):
+    """Disparity of the photo family's segments, each plane d = a + b x + c y moved into [lo, hi].
+
+    Per segment, over all its pixels: a plane whose span exceeds hi - lo is flattened about its
+    centroid (slopes scaled, the mean kept); then it is shifted, not clipped, into the range, so
+    every segment stays an exact plane. ``a``, ``b``, ``c`` are per label and are updated in place.
+    (DATA_VERSION <= 2 measured the extremes on every other pixel and did not flatten: 0.5 px out
+    of range in 1 scene of 10, up to 4.2 px, seed 3.)
+    """
+    n = len(a)
+    flat = lab.ravel()
+    d = (a[lab] + b[lab] * xx + c[lab] * yy).ravel()
+    dmin, dmax = np.full(n, np.inf), np.full(n, -np.inf)
+    np.minimum.at(dmin, flat, d)
+    np.maximum.at(dmax, flat, d)
+    have = cnt > 0
+    cx, cy = sx / np.maximum(cnt, 1), sy / np.maximum(cnt, 1)
+    dc = a + b * cx + c * cy  # the segment's mean disparity (planar: its value at the centroid)
+    span = np.where(have, dmax - dmin, 0)
+    f = np.where(span > hi - lo, (hi - lo) / np.maximum(span, 1e-12), 1.0)
+    a += (1 - f) * (b * cx + c * cy)
+    b *= f
+    c *= f
+    dmin, dmax = dc + f * (dmin - dc), dc + f * (dmax - dc)
+    a += np.where(have, np.maximum(0, lo - dmin) - np.maximum(0, dmax - hi), 0)
+    return np.clip(a[lab] + b[lab] * xx + c[lab] * yy, lo, hi).astype(np.float32)  # clip: float rounding only
+
+
 def _sample_range(rng, max_disparity, large_fraction=0.0):
     """The scene's disparity range [lo, hi]: hi log-uniform in [8, max_disparity - 1]; with
     ``large_fraction`` > 0, that share of scenes draws hi uniformly in [max_disparity / 2,
@@ -465,6 +495,25 @@ def _sample_range(rng, max_disparity, large_fraction=0.0):
         hi = float(np.exp(rng.uniform(np.log(8.0), np.log(max_disparity - 1.0))))
     lo = hi * rng.uniform(0.0, 0.4) if rng.random() < 0.8 else 0.0
     return lo, hi
+
+
+def _mask_in_right_view(m, lx, ly, b, thin):
+    """Where a layer's mask ``m`` (uint8, its box) covers the right pixels that see the box's ``lx, ly``.
+
+    Nearest sampling, not a thresholded bilinear one, so a 1-px line at a half-pixel offset does not
+    vanish. A plane with slope b > 0 shrinks by (1 - b) in the right view: its right pixels sample it
+    1 / (1 - b) px apart and so skipped a 1-px pole or wire in some rows, while its left pixels
+    counted as visible (DATA_VERSION <= 2). For ``thin`` layers, sampling +-(0.5 / (1 - b) - 0.5) px
+    more closes those gaps and widens nothing at b <= 0; solid shapes keep exact point sampling.
+    """
+    def at(x):
+        return cv2.remap(m, x, ly, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+    hit = at(lx)
+    if thin and b > 0:
+        h = np.float32(0.5 / (1.0 - b) - 0.5)
+        hit |= at(lx - h) | at(lx + h)
+    return hit > 0
 
 
 def _occlusion(disp_left, disp_right, right_hit):
@@ -604,7 +653,7 @@ class SyntheticStereo:
     def _render_layered(self, rng, lo, hi):
         h, w, wc = self._canvas()
         photos = self.photos
-        layers = []  # (plane (a, b, c), mask over the box or None, texture over the box, box x, y, w, h)
+        layers = []  # (plane (a, b, c), mask over the box or None, texture over the box, box x, y, w, h, thin)
         # background: one plane, or a wall and a ground plane (their max is a crease)
         for k in range(1 if rng.random() < 0.5 else 2):
             if k == 0:  # far wall
@@ -617,7 +666,7 @@ class SyntheticStereo:
                 b = rng.uniform(-1, 1) * min(0.05, 2 * (hi - d_bottom) / wc)
                 a = d_top - b * wc / 2
             tex = _texture(rng, h, wc, photos, (0.55, 0.25, 0.08, 0.12)).astype(np.float32)
-            layers.append(((a, b, c), None, tex, (0, 0, wc, h)))
+            layers.append(((a, b, c), None, tex, (0, 0, wc, h), False))
         n_obj = int(rng.integers(3, 13))
         for _ in range(n_obj):
             thin = rng.random() < 0.18
@@ -630,11 +679,11 @@ class SyntheticStereo:
             plane = _fit_plane(rng, dc, bx + bw / 2, by + bh / 2, (bw / 2 + 2, bh / 2 + 2), lo, hi,
                                0.25 if rng.random() < 0.7 else 0.0)
             tex = _texture(rng, bh, bw, photos).astype(np.float32)  # only the box is textured: fast
-            layers.append((plane, np.ascontiguousarray(m[by:by + bh, bx:bx + bw]), tex, (bx, by, bw, bh)))
+            layers.append((plane, np.ascontiguousarray(m[by:by + bh, bx:bx + bw]), tex, (bx, by, bw, bh), thin))
         # left view: z-buffer over the layers on the pixel grid, each layer within its box
         best = np.full((h, w), -np.inf, np.float32)
         left = np.zeros((h, w, 3), np.float32)
-        for (a, b, c), m, tex, (bx, by, bw, bh) in layers:
+        for (a, b, c), m, tex, (bx, by, bw, bh), _ in layers:
             x1 = min(bx + bw, w)
             if x1 <= bx:
                 continue
@@ -647,7 +696,7 @@ class SyntheticStereo:
         # right view: layer k seen at right pixel xr comes from x = (xr + a + c y) / (1 - b)
         best_r = np.full((h, w), -np.inf, np.float32)
         right = np.zeros((h, w, 3), np.float32)
-        for (a, b, c), m, tex, (bx, by, bw, bh) in layers:
+        for (a, b, c), m, tex, (bx, by, bw, bh), thin in layers:
             corners = [a + b * x + c * y for x in (bx, bx + bw) for y in (by, by + bh)]
             xr0 = max(0, int(np.floor(bx - max(corners))) - 1)
             xr1 = min(w, int(np.ceil(bx + bw - min(corners))) + 1)
@@ -659,8 +708,7 @@ class SyntheticStereo:
             lx, ly = xs - np.float32(bx), yy - np.float32(by)
             inside = (lx >= -0.5) & (lx <= bw - 0.5)
             if m is not None:
-                # nearest, not a thresholded bilinear sample: a 1-px line at a half-pixel offset must not vanish
-                inside &= cv2.remap(m, lx, ly, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0
+                inside &= _mask_in_right_view(m, lx, ly, b, thin)
             cur = best_r[by:by + bh, xr0:xr1]
             win = inside & (d > cur)
             if not win.any():
@@ -726,20 +774,7 @@ class SyntheticStereo:
         # some parts (fine segments) stand out of their object by a small step
         step = (rng.random(n_lab) < 0.25) * rng.uniform(-0.08, 0.08, n_lab) * (hi - lo)
         a = a + step
-        disp = (a[lab] + b[lab] * xx + c[lab] * yy).astype(np.float32)
-        # keep every segment inside [lo, hi] (planes are exact per segment; shift, don't clip)
-        # (on every other pixel in both directions, for speed: the range may be exceeded by a
-        # fraction of a pixel at a segment's extreme; _sample_range leaves 1 px of headroom)
-        sub_lab, sub_d = lab[::2, ::2].ravel(), disp[::2, ::2].ravel()
-        dmin = np.full(n_lab, np.inf)
-        dmax = np.full(n_lab, -np.inf)
-        np.minimum.at(dmin, sub_lab, sub_d)
-        np.maximum.at(dmax, sub_lab, sub_d)
-        have = cnt > 0
-        shift = np.where(have, np.maximum(0, lo - dmin) - np.maximum(0, dmax - hi), 0)
-        a = a + shift
-        disp = (a[lab] + b[lab] * xx + c[lab] * yy).astype(np.float32)
-        disp = np.maximum(disp, 0)
+        disp = _fit_segments_to_range(lab, a, b, c, xx, yy, cnt, sx, sy, lo, hi)
 
         # forward warp, z-buffered: splat each canvas pixel to floor/ceil of x - d
         xr = xx - disp
@@ -768,14 +803,55 @@ class SyntheticStereo:
 
 
 def _fill_disocclusions(img, hit):
-    """Fill right-view holes by mirroring the texture next to them (the background side).
+    """Fill right-view holes with the background texture beside them, mirrored, coherent across rows.
 
-    A hole run in a row is mirrored from the first covered pixel to its right (in the right view,
-    the surface uncovered to the right of a foreground object is the background there); at the
-    image's right border the run is mirrored from its left side instead. Vectorised per image.
+    In the right view, the surface uncovered to the right of a foreground object is the background
+    there, so a hole is mirrored from the background on its right. Each hole (8-connected component)
+    is mirrored about one smooth axis: a straight line fitted to the columns where its rows meet the
+    background (``x = p + q y``), sampled bicubically as the rest of the right view is. Our choice,
+    not Watson et al.'s: mirroring each row about its own seam (DATA_VERSION <= 2) kept rows
+    continuous at the seam, but segment boundaries are jagged, so neighbouring rows came from
+    columns pixels apart and the fill tore into horizontal streaks (0.43 of the left view's
+    high-frequency energy sat in the 8% of right-view pixels near holes: a tell "streaks =
+    disoccluded" that real right views do not have). Where the fitted mirror would read outside the
+    image or from another hole, and at the image's right border, the per-row mirror stays
+    (:func:`_mirror_rows`).
     """
     if hit.all():
         return img
+    filled = _mirror_rows(img, hit)
+    h, w = hit.shape
+    holes = ~hit
+    n, comp = cv2.connectedComponents(holes.astype(np.uint8), connectivity=8)
+    yy, xx = np.mgrid[0:h, 0:w]
+    # seams: the last hole pixel of each run with background to its right
+    seam = np.zeros_like(holes)
+    seam[:, :-1] = holes[:, :-1] & hit[:, 1:]
+    c, ys, es = comp[seam], yy[seam].astype(np.float64), xx[seam] + 1.0
+    s0 = np.bincount(c, minlength=n)
+    sy, se = np.bincount(c, ys, n), np.bincount(c, es, n)
+    syy, sey = np.bincount(c, ys * ys, n), np.bincount(c, es * ys, n)
+    den = s0 * syy - sy * sy
+    q = np.clip(np.where(den > 0, (s0 * sey - sy * se) / np.where(den > 0, den, 1), 0.0), -2, 2)
+    p = (se - q * sy) / np.maximum(s0, 1)
+    src = 2 * (p[comp] + q[comp] * yy) - xx
+    ok = holes & (s0[comp] > 0) & (src >= 0) & (src <= w - 1)
+    ok &= hit[yy, np.clip(np.rint(src), 0, w - 1).astype(np.int64)]
+    if not ok.any():
+        return filled
+    mirrored = cv2.remap(filled, np.where(ok, src, xx).astype(np.float32), yy.astype(np.float32), cv2.INTER_CUBIC,
+                         borderMode=cv2.BORDER_REFLECT_101)
+    out = filled.copy()
+    out[ok] = mirrored[ok]
+    return out
+
+
+def _mirror_rows(img, hit):
+    """Fill right-view holes by mirroring each row's texture about the hole's edge (the background side).
+
+    A hole run in a row is mirrored from the first covered pixel to its right; at the image's right
+    border the run is mirrored from its left side instead. Vectorised per image.
+    """
     h, w = hit.shape
     cols = np.arange(w)
     big = np.where(hit, cols[None, :], w)
