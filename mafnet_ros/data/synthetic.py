@@ -766,7 +766,7 @@ class SyntheticStereo:
         mix = rng.uniform(0.2, 0.9)
         dc = (1 - mix) * layout + mix * rng.uniform(lo, hi, n_coarse)
         ext = np.sqrt(np.maximum(ccnt, 1)) * 0.9 + 4  # rough half-extent of a segment
-        pa, pb, pc = np.empty(n_coarse), np.empty(n_coarse), np.empty(n_coarse)
+        pa, pb, pc = np.zeros(n_coarse), np.zeros(n_coarse), np.zeros(n_coarse)  # absent segments: unused
         slope = 0.15 if rng.random() < 0.8 else 0.02
         for g in np.nonzero(ccnt)[0]:
             pa[g], pb[g], pc[g] = _fit_plane(rng, dc[g], ccx[g], ccy[g], (ext[g], ext[g]), lo, hi, slope)
@@ -807,24 +807,26 @@ def _fill_disocclusions(img, hit):
 
     In the right view, the surface uncovered to the right of a foreground object is the background
     there, so a hole is mirrored from the background on its right. Each hole (8-connected component)
-    is mirrored about one smooth axis: a straight line fitted to the columns where its rows meet the
-    background (``x = p + q y``), sampled bicubically as the rest of the right view is. Our choice,
-    not Watson et al.'s: mirroring each row about its own seam (DATA_VERSION <= 2) kept rows
-    continuous at the seam, but segment boundaries are jagged, so neighbouring rows came from
-    columns pixels apart and the fill tore into horizontal streaks (0.43 of the left view's
-    high-frequency energy sat in the 8% of right-view pixels near holes: a tell "streaks =
-    disoccluded" that real right views do not have). Where the fitted mirror would read outside the
-    image or from another hole, and at the image's right border, the per-row mirror stays
+    is mirrored about one axis, a line x = p + q y fitted to the columns where its rows meet the
+    background, and sampled bicubically, as the rest of the right view is. Our choice, not Watson et
+    al.'s (they paste another photo): mirroring each row about its own seam (DATA_VERSION <= 2) kept
+    each row continuous there, but segment boundaries are jagged, so neighbouring rows came from
+    columns pixels apart and the fill tore into horizontal streaks. Vertical / horizontal gradient
+    inside holes, val seed 10020, 224x384 (elsewhere in the right view: 1.02): per-row mirror 1.21,
+    this line 1.015; a seam averaged over +-4 rows instead of a line 1.05, over +-8 rows 0.96.
+    A mirrored source that is itself a hole is read once that hole is filled (two passes). Where the
+    axis would still read a hole or outside the image (19% of hole pixels there), and for holes with
+    no background on their right (the image's right border), the per-row mirror stays
     (:func:`_mirror_rows`).
     """
     if hit.all():
         return img
-    filled = _mirror_rows(img, hit)
+    out = _mirror_rows(img, hit)
     h, w = hit.shape
     holes = ~hit
     n, comp = cv2.connectedComponents(holes.astype(np.uint8), connectivity=8)
     yy, xx = np.mgrid[0:h, 0:w]
-    # seams: the last hole pixel of each run with background to its right
+    # seams: the last hole pixel of each run with background to its right; least squares e = p + q y per hole
     seam = np.zeros_like(holes)
     seam[:, :-1] = holes[:, :-1] & hit[:, 1:]
     c, ys, es = comp[seam], yy[seam].astype(np.float64), xx[seam] + 1.0
@@ -835,14 +837,17 @@ def _fill_disocclusions(img, hit):
     q = np.clip(np.where(den > 0, (s0 * sey - sy * se) / np.where(den > 0, den, 1), 0.0), -2, 2)
     p = (se - q * sy) / np.maximum(s0, 1)
     src = 2 * (p[comp] + q[comp] * yy) - xx
-    ok = holes & (s0[comp] > 0) & (src >= 0) & (src <= w - 1)
-    ok &= hit[yy, np.clip(np.rint(src), 0, w - 1).astype(np.int64)]
-    if not ok.any():
-        return filled
-    mirrored = cv2.remap(filled, np.where(ok, src, xx).astype(np.float32), yy.astype(np.float32), cv2.INTER_CUBIC,
-                         borderMode=cv2.BORDER_REFLECT_101)
-    out = filled.copy()
-    out[ok] = mirrored[ok]
+    inside = holes & (s0[comp] > 0) & (src >= 0) & (src <= w - 1)
+    src_px = np.clip(np.rint(src), 0, w - 1).astype(np.int64)
+    mapx, mapy = np.where(inside, src, xx).astype(np.float32), yy.astype(np.float32)
+    done = hit.copy()
+    for _ in range(2):
+        ok = inside & ~done & done[yy, src_px]
+        if not ok.any():
+            break
+        mirrored = cv2.remap(out, mapx, mapy, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT_101)
+        out[ok] = mirrored[ok]
+        done |= ok
     return out
 
 
