@@ -140,24 +140,40 @@ def test_a_thin_layer_shows_in_every_right_view_row_whatever_its_slant(b):
             np.testing.assert_array_equal(thin, solid)  # nothing widened
 
 
+def _stripes_with_a_hole(edge, w=160):
+    """Vertical stripes (the background), an occluder of value 250 left of column 30, and a hole from
+    there to ``edge[y]``, the first background column of each row."""
+    h = len(edge)
+    xx = np.mgrid[0:h, 0:w][1].astype(np.float32)
+    img = np.repeat((128 + 60 * np.sin(xx / 4))[..., None], 3, axis=2)
+    hit = (xx >= edge[:, None]) | (xx < 30)
+    img[xx < 30] = 250
+    return np.where(hit[..., None], img, 0).astype(np.float32), hit
+
+
 def test_disocclusion_fill_is_coherent_across_rows():
     """A hole whose edge is jagged (as photo segments' are) is filled with the background mirrored
     about one axis: on vertical stripes the fill stays vertical stripes. Mirroring each row about its
-    own edge (DATA_VERSION 2) tore it into rows pixels apart (mean vertical step 24 here)."""
+    own edge (DATA_VERSION 2) tore it into rows pixels apart (mean vertical step 33 here)."""
     from mafnet_ros.data.synthetic import _fill_disocclusions
 
-    h, w = 64, 160
-    xx = np.mgrid[0:h, 0:w][1].astype(np.float32)
-    img = np.repeat((128 + 60 * np.sin(xx / 4))[..., None], 3, axis=2)
-    edge = 80 + np.random.default_rng(0).integers(-3, 4, h)  # the first background column per row
-    hit = xx >= edge[:, None]
-    hit[:, :30] = True  # the occluding object left of the hole
+    img, hit = _stripes_with_a_hole(80 + np.random.default_rng(0).integers(-3, 4, 64))
+    out = _fill_disocclusions(img, hit)
     holes = ~hit
-    out = _fill_disocclusions(np.where(holes[..., None], 0, img).astype(np.float32), hit)
-    inner = holes[1:] & holes[:-1]
-    step = np.abs(np.diff(out[..., 0], axis=0))[inner]
+    step = np.abs(np.diff(out[..., 0], axis=0))[holes[1:] & holes[:-1]]
     assert step.mean() < 2.0, step.mean()
-    assert np.abs(out[holes] - 128).max() <= 61  # mirrored stripes, not another texture
+    np.testing.assert_array_equal(out[hit], img[hit])  # only holes are written
+
+
+def test_disocclusion_fill_never_copies_the_occluder():
+    """A curved edge lies pixels right of the axis fitted to it; the fill there must not read
+    leftwards into the occluder (value 250), only the background's stripes (128 +- 60, cubic overshoot)."""
+    from mafnet_ros.data.synthetic import _fill_disocclusions
+
+    y = np.arange(128)
+    img, hit = _stripes_with_a_hole((75 + 25 * np.sin(y / 20)).astype(int))
+    out = _fill_disocclusions(img, hit)
+    assert out[~hit].max() < 200, out[~hit].max()
 
 
 def test_deterministic_by_seed_and_index():

@@ -811,13 +811,15 @@ def _fill_disocclusions(img, hit):
     background, and sampled bicubically, as the rest of the right view is. Our choice, not Watson et
     al.'s (they paste another photo): mirroring each row about its own seam (DATA_VERSION <= 2) kept
     each row continuous there, but segment boundaries are jagged, so neighbouring rows came from
-    columns pixels apart and the fill tore into horizontal streaks. Vertical / horizontal gradient
-    inside holes, val seed 10020, 224x384 (elsewhere in the right view: 1.02): per-row mirror 1.21,
-    this line 1.015; a seam averaged over +-4 rows instead of a line 1.05, over +-8 rows 0.96.
-    A mirrored source that is itself a hole is read once that hole is filled (two passes). Where the
-    axis would still read a hole or outside the image (19% of hole pixels there), and for holes with
-    no background on their right (the image's right border), the per-row mirror stays
-    (:func:`_mirror_rows`).
+    columns pixels apart and the fill tore into horizontal streaks. A mirrored source that is itself
+    a hole is read once that hole is filled (two passes). Where the axis would read a hole, outside
+    the image, or left of the row's own seam (a curved seam lies right of its line: the mirror would
+    copy the occluder beside itself), and for holes with no background on their right (the image's
+    right border), the per-row mirror (:func:`_mirror_rows`) stays. Measured on `SyntheticStereo(family="photo",
+    split="val", seed=10020)` scenes 0-39 at 224x384, the vertical / horizontal gradient inside
+    holes, 1.02 elsewhere in the right view: per-row mirror 1.21, this fill 1.06, with 26% of hole
+    pixels left to the per-row mirror (one line without the guard against leftward reads: 1.015; a
+    seam averaged over +-4 rows instead of a line: 1.05, over +-8: 0.96).
     """
     if hit.all():
         return img
@@ -837,7 +839,10 @@ def _fill_disocclusions(img, hit):
     q = np.clip(np.where(den > 0, (s0 * sey - sy * se) / np.where(den > 0, den, 1), 0.0), -2, 2)
     p = (se - q * sy) / np.maximum(s0, 1)
     src = 2 * (p[comp] + q[comp] * yy) - xx
-    inside = holes & (s0[comp] > 0) & (src >= 0) & (src <= w - 1)
+    # read only on the background side of the row's own seam: where a curved seam lies right of the
+    # line, the mirror would read leftwards, into the occluder, and copy it beside itself
+    nxt = np.minimum.accumulate(np.where(hit, xx, w)[:, ::-1], axis=1)[:, ::-1]
+    inside = holes & (s0[comp] > 0) & (src >= nxt) & (src <= w - 1)
     src_px = np.clip(np.rint(src), 0, w - 1).astype(np.int64)
     mapx, mapy = np.where(inside, src, xx).astype(np.float32), yy.astype(np.float32)
     done = hit.copy()
