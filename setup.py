@@ -8,7 +8,7 @@ setup(
     name=package_name,
     version="0.1.0",
     packages=find_packages(exclude=["test", "test.*"]),
-    package_data={package_name: ["weights/*.pt", "weights/README.md"], package_name + ".data.photos": ["*.jpg", "*.png", "README.md"]},
+    package_data={package_name: ["weights/*.pt", "weights/README.md", "weights/HISTORY.md"], package_name + ".data.photos": ["*.jpg", "*.png", "README.md"]},
     include_package_data=True,
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),

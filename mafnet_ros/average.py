@@ -5,7 +5,7 @@ stages of a run, or a run's last few ``step_*.pt``): stochastic weight averaging
 "Averaging Weights Leads to Wider Optima and Better Generalization", UAI 2018) and, for runs
 fine-tuned from one network, a "model soup" (Wortsman et al., ICML 2022). Not in the MAFNet paper;
 it changes no layer, only which weights the network holds. How v1.6 of the shipped weights was
-made (model card).
+made: mafnet_ros/weights/HISTORY.md.
 
 The BatchNorm running statistics of an average are not the statistics of the averaged network.
 ``--bn-batches N`` re-estimates them as SWA does (its ``update_bn``): reset, then a cumulative
