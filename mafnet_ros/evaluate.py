@@ -360,6 +360,10 @@ def main(argv: list[str] | None = None) -> int:
         result["warning"] = warning
     result.update({"root": args.root, "split": split,
                    "checkpoint": est.metadata.get("path"), "device": str(est.device), "git_sha": git_sha()})
+    if args.root is None and args.dataset.startswith("synthetic"):  # rendered here: which generator drew it
+        from .data.synthetic import DATA_VERSION
+
+        result["synthetic_data_version"] = DATA_VERSION
     write_results(out, result)
     print(describe(result))
     print(format_table(result))

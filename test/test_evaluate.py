@@ -7,6 +7,7 @@ import pytest
 
 from mafnet_ros.baselines import SGBMBaseline
 from mafnet_ros.checkpoint import load_checkpoint, save_checkpoint
+from mafnet_ros.data.synthetic import DATA_VERSION
 from mafnet_ros.evaluate import evaluate, format_table, main, training_overlap
 from mafnet_ros.inference import StereoEstimator
 from mafnet_ros.metrics import aggregate, disparity_metrics
@@ -168,6 +169,7 @@ def test_cli_on_generated_synthetic_validation_set(tmp_path, random_checkpoint):
     assert rc == 0
     result = json.loads((out / "results.json").read_text())
     assert result["max_disparity"] == 192 and list(result["methods"]) == ["MAFNet (random.pt)"]
+    assert result["synthetic_data_version"] == DATA_VERSION  # the sets change with the generator
     ds = build_dataset("synthetic-layered", split="val", size=(64, 256), length=2, seed=5)
     est = StereoEstimator.load(random_checkpoint, device="cpu")
     direct = [disparity_metrics(est.predict(s["left"], s["right"]), s["disparity"], s["valid"], max_disparity=192)
