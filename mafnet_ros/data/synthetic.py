@@ -19,7 +19,7 @@ Two families (`SyntheticStereo(family=...)`):
   splatted (vectorised, `np.maximum.at` on a key of quantised disparity and segment id) to the two
   right pixels around x - d; the winning segment's plane then gives the exact sub-pixel source
   x = xr + d_R(xr), sampled bicubically. Disocclusions (right pixels no left pixel reaches) are
-  filled by mirroring the adjacent background texture about a smooth axis per hole, so holes are
+  filled by mirroring the adjacent background texture about one fitted axis per hole, so holes are
   neither blurry, flat nor streaky (a network must not learn "blur = occluded").
 
 Both: the scene is built on a canvas wider than the left image by the largest disparity, so the
