@@ -12,8 +12,8 @@ from mafnet_ros.metrics import aggregate, disparity_metrics
 from ros_helpers import camera_infos, compressed_msg, image_msg, running
 
 # EPE (px) on synthetic-layered validation pairs at 128x256 through the node, after KITTI hole
-# filling. Measured with the shipped weights of 2026-12-14 (v0.3, 17600 CPU steps, model card in
-# mafnet_ros/weights/README.md): 12.30 px (v0.2: 19.21, v0.1: 24.85); the bound is that plus ~15%.
+# filling. Measured with the shipped weights of 2026-12-14 (v0.3, 17600 CPU steps, history in
+# mafnet_ros/weights/HISTORY.md): 12.30 px (v0.2: 19.21, v0.1: 24.85); the bound is that plus ~15%.
 # v0.5 (2026-12-16): 12.85 px, JPEG 13.29 (+3%): better on every `mafnet eval` set, not on these 4.
 # v0.6 (2026-12-16): 9.77 px, JPEG 10.22. v0.7 (2026-12-16, generator's right view bicubic since):
 # 8.08 px, JPEG 8.82 (+9%); the bound went from 14.0 to 10.0 (v0.7 plus ~25%: a later stage may be

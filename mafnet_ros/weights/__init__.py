@@ -1,2 +1,2 @@
-"""The shipped MAFNet weights (mafnet.pt) and their model card (README.md); a package so that
+"""The shipped MAFNet weights (mafnet.pt), their model card (README.md) and history (HISTORY.md); a package so that
 setuptools ships the files as package data."""
