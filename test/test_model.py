@@ -200,6 +200,34 @@ def test_loss_uses_equation_3_and_valid_pixels():
     assert abs(float(t2["loss_d1"]) - 3.5) < 1e-6
 
 
+def test_loss_beyond_pulls_unmatched_border_pixels_past_the_border():
+    """unmatched="beyond": a pixel whose match x - gt < 0 lies left of the right image costs nothing once
+    D1 >= x + 1 (D0 >= j + 1/4 at 1/4 resolution) and is pulled up to it otherwise; other pixels keep Eq. (3)."""
+    gt = torch.full((1, 1, 8, 16), 6.0)  # columns 0..5 have no match in the right view
+    valid = torch.ones_like(gt, dtype=torch.bool)
+    zero = {"d0": torch.zeros(1, 1, 2, 4), "d1": torch.zeros(1, 1, 8, 16)}
+    _, paper = mafnet_loss(zero, gt, valid, 192)
+    _, beyond = mafnet_loss(zero, gt, valid, 192, unmatched="beyond")
+    assert abs(float(paper["loss_d1"]) - 5.5) < 1e-6 and abs(float(paper["loss_d0"]) - 1.0) < 1e-6
+    # D1: columns 6..15 err 6 (5.5 each); column x < 6 err x + 1: 0.5, 1.5, 2.5, 3.5, 4.5, 5.5
+    assert abs(float(beyond["loss_d1"]) - (10 * 5.5 + 18.0) / 16) < 1e-6
+    # D0 (gt 1.5): columns j = 0, 1 (x = 0, 4 < 6) err 0.25 and 1.25, columns 2, 3 err 1.5
+    assert abs(float(beyond["loss_d0"]) - (0.03125 + 0.75 + 1.0 + 1.0) / 4) < 1e-6
+    d1 = gt.clone().requires_grad_(True)
+    d1.data[..., :6] = 20.0  # past the border: no cost, no gradient; in Eq. (3) an error of 14 px
+    d0 = (gt[..., ::4, ::4] / 4).clone().requires_grad_(True)
+    loss, terms = mafnet_loss({"d0": d0, "d1": d1}, gt, valid, 192, unmatched="beyond")
+    loss.backward()
+    assert loss.item() == 0.0 and d1.grad.abs().sum().item() == 0.0
+    assert float(mafnet_loss({"d0": d0, "d1": d1}, gt, valid, 192)[1]["loss_d1"]) > 1.0
+    d1.data[..., :6] = 2.0  # short of the border at columns 2..5: pulled up there (negative gradient)
+    d1.grad = None
+    mafnet_loss({"d0": d0, "d1": d1}, gt, valid, 192, unmatched="beyond")[0].backward()
+    assert (d1.grad[..., 2:6] < 0).all() and (d1.grad[..., :2] == 0).all() and (d1.grad[..., 6:] == 0).all()
+    with pytest.raises(ValueError, match="unmatched='nope'"):
+        mafnet_loss(zero, gt, valid, 192, unmatched="nope")
+
+
 def test_loss_with_global_pixel_counts_is_the_pooled_mean():
     """DDP's rule: two ranks, each dividing by half the global counts, average to the loss of the
     whole batch pooled in one process, however unequal their valid pixels (sparse GT)."""
