@@ -42,14 +42,17 @@ def border_targets(d0: torch.Tensor, d1: torch.Tensor, gt4: torch.Tensor, gt: to
     monocular guess can reach). 2026-12-21, the real scene (``notes/diag/real.py``): checkpoints of
     stages 20-22 kept 9-34% of that left-border band as estimates, and scored 7-16 px EPE there once
     the KITTI fill spread them (v1.7: 3%, 2.5 px). Trained to point past the border, the network says
-    "no match" there and the estimator marks the pixel invalid. x is the crop's column: the crop's right view has no match there either.
-    D0 (1/4-resolution units, columns 4j) gets the same rule: target max(D0, j + 1/4).
+    "no match" there and the estimator marks the pixel invalid. x is the crop's column: the crop's
+    right view has no match there either. D0 (1/4-resolution units) of block j, full-resolution
+    columns 4j..4j+3, on the border where its top-left pixel 4j is (the pixel its target samples):
+    target max(D0, j + 1), i.e. 4 D0 >= (4j + 3) + 1, past the block's last column, so that the
+    D1 rule can hold on all four columns (D1 is a convex combination of 4 D0 of neighbours).
     """
     x = torch.arange(gt.shape[-1], device=gt.device, dtype=gt.dtype)
     border = mask & (x - gt < 0)
     gt1 = torch.where(border, torch.maximum(d1.detach(), x + 1), gt)
     x4 = x[::4] / 4
-    gt0 = torch.where(border[..., ::4, ::4], torch.maximum(d0.detach(), x4 + 0.25), gt4)
+    gt0 = torch.where(border[..., ::4, ::4], torch.maximum(d0.detach(), x4 + 1), gt4)
     return gt0, gt1
 
 

@@ -4,7 +4,7 @@
 
 The scene (Middlebury 2014 Motorcycle via scikit-image) has no occlusion mask, only left-view GT. A
 left pixel x counts as occluded when a pixel to its right lands at or left of its own right-view match,
-min_{x' > x} (x' - d(x')) < x - d(x) - 0.5, or when its match x - d(x) leaves the image. That is the
+min_{x' > x} (x' - d(x')) <= x - d(x), or when its match x - d(x) leaves the image. That is the
 left half of Middlebury's left-right check (it lacks the right GT), so it misses occlusions where the
 GT is unknown. Scored as `mafnet eval` scores the scene (metrics.disparity_metrics, holes filled).
 """
@@ -23,7 +23,7 @@ gt, valid = s["disparity"], s["valid"]
 xr = np.where(valid, np.arange(gt.shape[1], dtype=np.float32)[None] - gt, np.inf)  # right-view match
 nearest_right = np.minimum.accumulate(xr[:, ::-1], axis=1)[:, ::-1]  # min over x' >= x
 nearest_right = np.concatenate([nearest_right[:, 1:], np.full((gt.shape[0], 1), np.inf, np.float32)], axis=1)
-noc = valid & (nearest_right >= xr - 0.5) & (xr >= 0)
+noc = valid & (nearest_right > xr) & (xr >= 0)
 print(f"GT {gt[valid].min():.1f}-{gt[valid].max():.1f} px on {valid.mean():.1%} of pixels; "
       f"occluded by this test: {(valid & ~noc).sum() / valid.sum():.1%} of them")
 bands = ((0, 12), (12, 24), (24, 48), (48, 96))
@@ -42,4 +42,4 @@ for ck in sys.argv[1:] or [None]:
         band = noc & (gt >= lo) & (gt < hi)
         b = disparity_metrics(pred, gt, band)
         print(f"  non-occluded {lo:2d}-{hi:2d} px: {b['count']:6d} px, EPE {b['epe']:.3f}, Bad-1 {b['bad1']:.1f}%, "
-              f"median signed error {np.median(signed[band]):+.2f} px")
+              f"median signed error {np.nanmedian(signed[band]):+.2f} px")

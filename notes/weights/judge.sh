@@ -22,6 +22,6 @@ done
 $PY -m mafnet_ros.cli eval --dataset real-motorcycle --checkpoint $J/cand.pt --dense --baselines none --out $J/cand/real-dense
 $PY notes/weights/compare.py $J
 # Where the real scene's error comes from (non-occluded / occluded / left border): 2026-12-21, stage 21's
-# 1.98 vs v1.7's 1.66 px was all left-border guesses (13.65 vs 2.51 px there; non-occluded 1.071 vs 1.056).
+# 1.98 vs v1.7's 1.66 px was all left-border guesses (13.65 vs 2.51 px there; non-occluded 1.066 vs 1.050).
 $PY notes/diag/real.py $J/cand.pt $J/shipped.pt
 echo "judged: $J/cand vs $J/shipped"
