@@ -48,7 +48,7 @@ from .cli import SizeAction
 from .checkpoint import git_sha, read_checkpoint, save_checkpoint, strip_wrapper_prefixes, unwrap
 from .data.synthetic import DATA_VERSION
 from .inference import cpu_has_bf16
-from .model import UNMATCHED_BORDER, MAFNet, MAFNetConfig, loss_pixel_counts, mafnet_loss
+from .model import MAFNet, MAFNetConfig, loss_pixel_counts, mafnet_loss
 
 
 @dataclass
@@ -75,7 +75,6 @@ class TrainConfig:
     grad_clip: float = 1.0
     lambda0: float = 0.3
     lambda1: float = 1.0
-    unmatched_border: str = "gt"  # "beyond": pixels whose match is left of the right image (model.loss.border_targets)
     seed: int = 0
     init: str = ""
     workers: int = 2
@@ -179,8 +178,6 @@ def config_problem(cfg: TrainConfig) -> str | None:
     if not 0 <= cfg.jpeg_prob <= 1 or not 0 <= cfg.photo_fraction <= 1 or not 0 <= cfg.large_disparity_fraction <= 1:
         return (f"--jpeg-prob {cfg.jpeg_prob}, --photo-fraction {cfg.photo_fraction} and --large-disparity-fraction "
                 f"{cfg.large_disparity_fraction} must be in [0, 1]")
-    if cfg.unmatched_border not in UNMATCHED_BORDER:
-        return f"--unmatched-border {cfg.unmatched_border!r}: use one of {', '.join(UNMATCHED_BORDER)}"
     if cfg.train_split not in ("train", "all"):
         return f"--train-split {cfg.train_split!r}: use train or all"
     if cfg.max_disparity % 4 or cfg.max_disparity < 4:
@@ -653,7 +650,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
                 dist.all_reduce(pixel_counts, op=dist.ReduceOp.SUM)
                 pixel_counts = pixel_counts / world
             loss, terms = mafnet_loss(out_, gt, valid, cfg.max_disparity, cfg.lambda0, cfg.lambda1,
-                                      pixel_counts=pixel_counts, unmatched=cfg.unmatched_border)
+                                      pixel_counts=pixel_counts)
             opt.zero_grad(set_to_none=True)
             scaler.scale(loss).backward()
             scaler.unscale_(opt)
@@ -786,10 +783,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="share of synthetic training scenes whose disparities reach past max-disparity/2 (default 0)")
     p.add_argument("--jpeg-prob", dest="jpeg_prob", type=float,
                    help="share of training pairs JPEG-compressed at quality 70-95 (compressed image topics)")
-    p.add_argument("--unmatched-border", dest="unmatched_border", choices=list(UNMATCHED_BORDER),
-                   help="pixels whose true match lies left of the right image: gt = trained to their GT (the "
-                        "paper's Eq. (3), default); beyond = only pulled past the border, so that inference marks "
-                        "them invalid instead of guessing")
     p.add_argument("--lr", type=float)
     p.add_argument("--weight-decay", dest="weight_decay", type=float)
     p.add_argument("--warmup-fraction", dest="warmup_fraction", type=float)

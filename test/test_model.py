@@ -200,36 +200,6 @@ def test_loss_uses_equation_3_and_valid_pixels():
     assert abs(float(t2["loss_d1"]) - 3.5) < 1e-6
 
 
-def test_loss_beyond_pulls_unmatched_border_pixels_past_the_border():
-    """unmatched="beyond": a pixel whose match x - gt < 0 lies left of the right image costs nothing once
-    D1 >= x + 1 (D0 >= j + 1 on 1/4 block j) and is pulled up to it otherwise; other pixels keep Eq. (3)."""
-    gt = torch.full((1, 1, 8, 16), 7.0)  # columns 0..6 have no match in the right view
-    valid = torch.ones_like(gt, dtype=torch.bool)
-    zero = {"d0": torch.zeros(1, 1, 2, 4), "d1": torch.zeros(1, 1, 8, 16)}
-    _, paper = mafnet_loss(zero, gt, valid, 192)
-    _, beyond = mafnet_loss(zero, gt, valid, 192, unmatched="beyond")
-    assert abs(float(paper["loss_d1"]) - 6.5) < 1e-6 and abs(float(paper["loss_d0"]) - 1.25) < 1e-6
-    # D1: columns 7..15 err 7 (loss 6.5 each); column x < 7 err x + 1 = 1..7 (losses 0.5, 1.5, ..., 6.5: 24.5)
-    assert abs(float(beyond["loss_d1"]) - (9 * 6.5 + 24.5) / 16) < 1e-6
-    # D0 (gt 1.75): blocks j = 0, 1 (columns 0, 4 < 7) target j + 1: err 1, 2 (losses 0.5, 1.5);
-    # blocks 2, 3 (columns 8, 12) keep gt: err 1.75 (loss 1.25)
-    assert abs(float(beyond["loss_d0"]) - (0.5 + 1.5 + 1.25 + 1.25) / 4) < 1e-6
-    d1 = gt.clone().requires_grad_(True)
-    d1.data[..., :7] = 20.0  # past the border: no cost, no gradient; in Eq. (3) an error of 13 px
-    d0 = (gt[..., ::4, ::4] / 4).clone().requires_grad_(True)
-    d0.data[..., :2] = 2.0  # blocks 0, 1: 4 D0 = 8 px, past their last columns (3, 7)
-    loss, terms = mafnet_loss({"d0": d0, "d1": d1}, gt, valid, 192, unmatched="beyond")
-    loss.backward()
-    assert loss.item() == 0.0 and d1.grad.abs().sum().item() == 0.0 and d0.grad.abs().sum().item() == 0.0
-    assert float(mafnet_loss({"d0": d0, "d1": d1}, gt, valid, 192)[1]["loss_d1"]) > 1.0
-    d1.data[..., :7] = 2.0  # short of the border at columns 2..6: pulled up there (negative gradient)
-    d1.grad = None
-    mafnet_loss({"d0": d0, "d1": d1}, gt, valid, 192, unmatched="beyond")[0].backward()
-    assert (d1.grad[..., 2:7] < 0).all() and (d1.grad[..., :2] == 0).all() and (d1.grad[..., 7:] == 0).all()
-    with pytest.raises(ValueError, match="unmatched='nope'"):
-        mafnet_loss(zero, gt, valid, 192, unmatched="nope")
-
-
 def test_loss_with_global_pixel_counts_is_the_pooled_mean():
     """DDP's rule: two ranks, each dividing by half the global counts, average to the loss of the
     whole batch pooled in one process, however unequal their valid pixels (sparse GT)."""

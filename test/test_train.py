@@ -132,12 +132,6 @@ def test_config_layers_and_presets(tmp_path):
     for flag in ("--log-every", "--ckpt-every"):  # a modulus each step: 0 crashed after the first step
         with pytest.raises(SystemExit, match="must be >= 1"):
             resolve_config(build_parser().parse_args([flag, "0"]))
-    # the paper's Eq. (3) at the left border unless asked (model.loss.border_targets)
-    assert cfg.unmatched_border == "gt"
-    assert resolve_config(build_parser().parse_args(["--unmatched-border", "beyond"])).unmatched_border == "beyond"
-    (tmp_path / "border.yaml").write_text("unmatched_border: clamp\n")
-    with pytest.raises(SystemExit, match="--unmatched-border 'clamp': use one of gt, beyond"):
-        resolve_config(build_parser().parse_args(["--config", str(tmp_path / "border.yaml")]))
     (tmp_path / "bad.yaml").write_text("cuda_amp_dtype: fp32\n")
     with pytest.raises(SystemExit, match="fp16 or bf16"):
         resolve_config(build_parser().parse_args(["--config", str(tmp_path / "bad.yaml")]))
@@ -155,23 +149,6 @@ def test_short_training_run_lowers_the_loss(tmp_path, cpu_bf16):
     assert meta["train_split"] == "train" and meta["training_data"] == cfg.datasets
     assert losses[-10:].mean() < 0.8 * losses[:5].mean(), (losses[:5], losses[-10:])
     assert (tmp_path / "run" / "last.pt").is_file() and (tmp_path / "run" / "config.yaml").is_file()
-
-
-def test_unmatched_border_reaches_the_loss(tmp_path, monkeypatch):
-    """--unmatched-border beyond trains with model.loss.border_targets: the batches hold left-border
-    pixels (synthetic scenes reach 6+ px), so its loss differs from Eq. (3)'s on the same first step."""
-    torch.set_num_threads(1)
-    import mafnet_ros.train as train_module
-    seen, real_loss = [], train_module.mafnet_loss
-
-    def spy(*args, **kwargs):
-        seen.append(kwargs["unmatched"])
-        return real_loss(*args, **kwargs)
-
-    monkeypatch.setattr(train_module, "mafnet_loss", spy)
-    first = {mode: train(TrainConfig(out=str(tmp_path / mode), steps=1, unmatched_border=mode, **TINY),
-                         progress=False)["losses"][0] for mode in ("gt", "beyond")}
-    assert seen == ["gt", "beyond"] and first["beyond"] < first["gt"]
 
 
 def test_resume_gives_the_same_state_as_an_uninterrupted_run(tmp_path):

@@ -28,34 +28,6 @@ def loss_masks(gt: torch.Tensor, valid: torch.Tensor, max_disparity: int):
     return gt4, mask4, mask
 
 
-UNMATCHED_BORDER = ("gt", "beyond")
-"""How Eq. (3) treats pixels whose true match lies left of the right image (see :func:`border_targets`)."""
-
-
-def border_targets(d0: torch.Tensor, d1: torch.Tensor, gt4: torch.Tensor, gt: torch.Tensor,
-                   mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Targets of Eq. (3) with ``unmatched="beyond"``: where a pixel's true match x - gt lies left of
-    the right image (x - gt < 0, the estimator's invalid test), the target is max(D, x + 1 px) instead
-    of gt, so any estimate past the border costs nothing and one short of it is pulled to x + 1.
-
-    Paper-silent choice (Eq. (3) scores every valid pixel against its GT, which there only a
-    monocular guess can reach). 2026-12-21, the real scene (``notes/diag/real.py``): checkpoints of
-    stages 20-22 kept 9-34% of that left-border band as estimates, and scored 7-16 px EPE there once
-    the KITTI fill spread them (v1.7: 3%, 2.5 px). Trained to point past the border, the network says
-    "no match" there and the estimator marks the pixel invalid. x is the crop's column: the crop's
-    right view has no match there either. D0 (1/4-resolution units) of block j, full-resolution
-    columns 4j..4j+3, on the border where its top-left pixel 4j is (the pixel its target samples):
-    target max(D0, j + 1), i.e. 4 D0 >= (4j + 3) + 1, past the block's last column, so that the
-    D1 rule can hold on all four columns (D1 is a convex combination of 4 D0 of neighbours).
-    """
-    x = torch.arange(gt.shape[-1], device=gt.device, dtype=gt.dtype)
-    border = mask & (x - gt < 0)
-    gt1 = torch.where(border, torch.maximum(d1.detach(), x + 1), gt)
-    x4 = x[::4] / 4
-    gt0 = torch.where(border[..., ::4, ::4], torch.maximum(d0.detach(), x4 + 1), gt4)
-    return gt0, gt1
-
-
 def loss_pixel_counts(gt: torch.Tensor, valid: torch.Tensor, max_disparity: int) -> torch.Tensor:
     """How many pixels each term of Eq. (3) averages over, as a float tensor [n0, n1]: what DDP ranks
     all-reduce so that each term is the mean over the global batch (see :func:`mafnet_loss`)."""
@@ -65,7 +37,7 @@ def loss_pixel_counts(gt: torch.Tensor, valid: torch.Tensor, max_disparity: int)
 
 def mafnet_loss(out: dict, gt: torch.Tensor, valid: torch.Tensor, max_disparity: int,
                 lambda0: float = 0.3, lambda1: float = 1.0,
-                pixel_counts: torch.Tensor | None = None, unmatched: str = "gt") -> tuple[torch.Tensor, dict]:
+                pixel_counts: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
     """L = lambda0 SmoothL1(D0 - D_gt^{1/4}) + lambda1 SmoothL1(D1 - D_gt), Eq. (3).
 
     SmoothL1 with beta = 1 (PyTorch's default, the usual one in stereo; the paper gives none).
@@ -78,16 +50,10 @@ def mafnet_loss(out: dict, gt: torch.Tensor, valid: torch.Tensor, max_disparity:
     DDP passes the global batch's counts divided by the world size, so that DDP's average of
     the ranks' gradients is the gradient of the global batch's pooled mean: with sparse GT
     (KITTI) a rank's own mean would weigh its pixels by how few valid ones it happened to get.
-    unmatched: "gt" (the paper's Eq. (3)) or "beyond": pixels whose match lies left of the right
-    image are pulled past the border instead (:func:`border_targets`).
     Returns the loss and a dict of its detached terms.
     """
-    if unmatched not in UNMATCHED_BORDER:
-        raise ValueError(f"unmatched={unmatched!r}: use one of {', '.join(UNMATCHED_BORDER)}")
     gt4, mask4, mask = loss_masks(gt, valid, max_disparity)
     d0, d1 = out["d0"], out["d1"]
-    if unmatched == "beyond":
-        gt4, gt = border_targets(d0, d1, gt4, gt, mask)
     if pixel_counts is None:
         l0 = F.smooth_l1_loss(d0[mask4], gt4[mask4]) if mask4.any() else d0.sum() * 0
         l1 = F.smooth_l1_loss(d1[mask], gt[mask]) if mask.any() else d1.sum() * 0
