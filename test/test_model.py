@@ -10,6 +10,7 @@ from mafnet_ros.model import VARIANTS, MAFNet, MAFNetConfig, loss_pixel_counts, 
 from mafnet_ros.model.aahf import AAHF, adaptive_pool_matrix
 from mafnet_ros.model.affa import AFFA, dft_band_filter, normalized_radius
 from mafnet_ros.model.cost_volume import groupwise_correlation_volume
+from mafnet_ros.model.upsample import regression_confidence
 
 TABLE_I_PARAMS_M = {"baseline": 3.69, "affa": 3.81, "mafnet": 3.82}
 
@@ -61,6 +62,25 @@ def test_eval_outputs_and_aux():
     assert c.shape == (1, 1, 64, 96) and c.min() >= 0 and c.max() <= 1 + 1e-6
     # D1 lies in the regression range [0, D - 4].
     assert d1.min() >= 0 and d1.max() <= 188 + 1e-3
+
+
+def test_regression_confidence_is_the_reciprocal_perplexity():
+    """exp(-H(P)) per pixel: 1 one-hot, 1/2 for two equal candidates however far apart (the bimodal
+    code that Eq. (3)'s mean-only loss allows), 1/n for n equal ones, 1/48 uniform; zeros are fine."""
+    prob = torch.zeros(1, 48, 1, 5)
+    prob[0, 7, 0, 0] = 1
+    prob[0, [4, 7], 0, 1] = 0.5
+    prob[0, [4, 5], 0, 2] = 0.5
+    prob[0, :4, 0, 3] = 0.25
+    prob[0, :, 0, 4] = 1 / 48
+    c = regression_confidence(prob)
+    assert c.shape == (1, 1, 1, 5)
+    torch.testing.assert_close(c.flatten(), torch.tensor([1, 0.5, 0.5, 0.25, 1 / 48]), rtol=1e-5, atol=1e-6)
+    # sharper beats flatter at the same mean
+    sharp, flat = torch.zeros(1, 48, 1, 1), torch.zeros(1, 48, 1, 1)
+    sharp[0, [9, 10, 11], 0, 0] = torch.tensor([0.1, 0.8, 0.1])
+    flat[0, 6:15, 0, 0] = 1 / 9
+    assert regression_confidence(sharp) > regression_confidence(flat)
 
 
 def test_size_not_multiple_of_32_is_a_clear_error():

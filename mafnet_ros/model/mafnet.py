@@ -106,7 +106,7 @@ class MAFNet(nn.Module):
                 return {"d0": d0, "d1": d1}
             if not aux:
                 return d1
-            confidence = self.upsampling.upsample(regression_confidence(prob, d0), weights)
+            confidence = self.upsampling.upsample(regression_confidence(prob), weights)
         return {"d0": d0, "d1": d1, "confidence": confidence, "a_high": a_high}
 
     def set_exportable(self, flag: bool = True) -> "MAFNet":

@@ -15,10 +15,21 @@ def disparity_regression(cost: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor
     return (prob * d).sum(1, keepdim=True), prob
 
 
-def regression_confidence(prob: torch.Tensor, d0: torch.Tensor) -> torch.Tensor:
-    """Probability mass within +-1 candidate of the regressed D0: sum_d P(d) [|d - D0| <= 1]."""
-    d = torch.arange(prob.shape[1], device=prob.device, dtype=prob.dtype).view(1, -1, 1, 1)
-    return (prob * ((d - d0).abs() <= 1).to(prob.dtype)).sum(1, keepdim=True)
+def regression_confidence(prob: torch.Tensor) -> torch.Tensor:
+    """Confidence of Eq. (2)'s regression: exp(-H(P)), P the softmax over the D/4 candidates.
+
+    The reciprocal of P's effective number of candidates (its perplexity): 1 for a one-hot P, 1/2 for
+    two equal candidates, 1/(D/4) for a uniform P; B x 1 x h x w. The paper defines no confidence
+    (DESIGN.md asks for one from the probability volume). Our choice, and why: Eq. (3) supervises only
+    the mean of P, so the network is free to encode a disparity as two non-adjacent candidates (v1.7:
+    candidates 4 and 7 with 0.54 / 0.43 where the truth is 5.45; 43-45% of pixels, as accurate as the
+    rest). The mass within +-1 candidate of D0, shipped before 2026-12-22, reads such pixels as unsure:
+    ranking pixels by correctness (D0 within 3 px) its AUC was 0.72 on the real scene and 0.77 on 10
+    photo pairs, the entropy's 0.87 and 0.91; masses within +-2 / +-3 and the peak probability lie
+    between (notes/diag/confidence.py).
+    """
+    plogp = prob * torch.log(prob.clamp_min(1e-30))  # 0 log 0 = 0
+    return torch.exp(plogp.sum(1, keepdim=True)).clamp(0, 1)
 
 
 class SuperpixelUpsampling(nn.Module):
