@@ -11,7 +11,8 @@ spreads it. Prints, per checkpoint:
 - a uniqueness check on the one network run, as an alternative to a left-right check: D_L forward-warped to
   the right view with a z-buffer (the largest disparity landing on round(x - d) wins); a pixel becomes
   invalid when a pixel with a disparity larger by more than t px lands on its match. Scored with holes
-  filled (metrics.disparity_metrics) on the real scene and on photo pairs 0, 5, ..., 45.
+  filled (metrics.disparity_metrics) on the real scene and on photo pairs 0, 5, ..., 45;
+- the real scene with the estimator's confidence_threshold at 0.2 and 0.3.
 """
 import sys
 
@@ -83,3 +84,9 @@ for ck in sys.argv[1:] or [None]:
         print(f"  {label}: real EPE {r['epe']:.3f}, Bad-3 {r['bad3']:.2f}%, density {r['density']:.1f}%, border kept "
               f"{100 * kept.sum() / border.sum():.1f}%; photo pairs 0, 5, ..., 45 EPE {a['epe']:.3f}, "
               f"Bad-3 {a['bad3']:.2f}%, density {a['density']:.1f}%")
+    for t in (0.2, 0.3):  # the estimator's confidence_threshold (exp(-H) confidence since 2026-12-22)
+        est.confidence_threshold = t
+        d = est.predict(real["left"], real["right"])
+        r = disparity_metrics(d, gt, valid)
+        print(f"  confidence_threshold {t}: real EPE {r['epe']:.3f}, Bad-3 {r['bad3']:.2f}%, density {r['density']:.1f}%, "
+              f"border kept {100 * (border & np.isfinite(d)).sum() / border.sum():.1f}%")
