@@ -75,6 +75,7 @@ class TrainConfig:
     grad_clip: float = 1.0
     lambda0: float = 0.3
     lambda1: float = 1.0
+    unimodal_weight: float = 0.0  # two-hot cross-entropy on P beside Eq. (3) (model/loss.py): not in the paper
     seed: int = 0
     init: str = ""
     workers: int = 2
@@ -178,6 +179,8 @@ def config_problem(cfg: TrainConfig) -> str | None:
     if not 0 <= cfg.jpeg_prob <= 1 or not 0 <= cfg.photo_fraction <= 1 or not 0 <= cfg.large_disparity_fraction <= 1:
         return (f"--jpeg-prob {cfg.jpeg_prob}, --photo-fraction {cfg.photo_fraction} and --large-disparity-fraction "
                 f"{cfg.large_disparity_fraction} must be in [0, 1]")
+    if not (cfg.unimodal_weight >= 0 and math.isfinite(cfg.unimodal_weight)):
+        return f"--unimodal-weight {cfg.unimodal_weight} must be a finite number >= 0"
     if cfg.train_split not in ("train", "all"):
         return f"--train-split {cfg.train_split!r}: use train or all"
     if cfg.max_disparity % 4 or cfg.max_disparity < 4:
@@ -650,7 +653,7 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
                 dist.all_reduce(pixel_counts, op=dist.ReduceOp.SUM)
                 pixel_counts = pixel_counts / world
             loss, terms = mafnet_loss(out_, gt, valid, cfg.max_disparity, cfg.lambda0, cfg.lambda1,
-                                      pixel_counts=pixel_counts)
+                                      pixel_counts=pixel_counts, unimodal_weight=cfg.unimodal_weight)
             opt.zero_grad(set_to_none=True)
             scaler.scale(loss).backward()
             scaler.unscale_(opt)
@@ -685,14 +688,15 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
                 sched.step()
             step += 1
             step_loss, stop = terms["loss"], stop_request.signum is not None
-            if world > 1:  # one all-reduce: the global batch's loss and its two terms (each rank's is its
+            if world > 1:  # one all-reduce: the global batch's loss and its terms (each rank's is its
                 # pixels' sum over the global count / world, so the mean over ranks is the global mean), and
                 # whether any rank got a stop signal (each gets it, maybe a step apart): all stop at one step
-                both = torch.stack([step_loss.detach().float(), terms["loss_d0"].float(), terms["loss_d1"].float(),
+                names = [k for k in terms if k != "loss"]
+                both = torch.stack([step_loss.detach().float(), *(terms[k].float() for k in names),
                                     torch.tensor(float(stop), device=step_loss.device)])
                 dist.all_reduce(both, op=dist.ReduceOp.SUM)
-                step_loss, stop = both[0] / world, bool(both[3] > 0)
-                terms = {**terms, "loss_d0": both[1] / world, "loss_d1": both[2] / world}
+                step_loss, stop = both[0] / world, bool(both[-1] > 0)
+                terms = {**terms, **{k: both[1 + i] / world for i, k in enumerate(names)}}
             losses.append(float(step_loss))
             summary["wall_time_s"] = prev_wall + time.time() - start_wall
             if rank == 0:
@@ -712,6 +716,8 @@ def train(cfg: TrainConfig, progress: bool = True, stop_after: int | None = None
                         writer.add_scalar("train/loss", mean_loss, step)
                         writer.add_scalar("train/loss_d0", float(terms["loss_d0"]), step)
                         writer.add_scalar("train/loss_d1", float(terms["loss_d1"]), step)
+                        if "loss_unimodal" in terms:
+                            writer.add_scalar("train/loss_unimodal", float(terms["loss_unimodal"]), step)
                         writer.add_scalar("train/lr", sched.get_last_lr()[0], step)
                         writer.add_scalar("train/grad_norm", float(grad_norm), step)
                         writer.add_scalar("train/steps_per_s", speed, step)
@@ -783,6 +789,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="share of synthetic training scenes whose disparities reach past max-disparity/2 (default 0)")
     p.add_argument("--jpeg-prob", dest="jpeg_prob", type=float,
                    help="share of training pairs JPEG-compressed at quality 70-95 (compressed image topics)")
+    p.add_argument("--unimodal-weight", dest="unimodal_weight", type=float,
+                   help="weight of a two-hot cross-entropy on the candidates' probability beside Eq. (3) "
+                        "(default 0: the paper's loss alone)")
     p.add_argument("--lr", type=float)
     p.add_argument("--weight-decay", dest="weight_decay", type=float)
     p.add_argument("--warmup-fraction", dest="warmup_fraction", type=float)

@@ -10,6 +10,7 @@ from mafnet_ros.model import VARIANTS, MAFNet, MAFNetConfig, loss_pixel_counts, 
 from mafnet_ros.model.aahf import AAHF, adaptive_pool_matrix
 from mafnet_ros.model.affa import AFFA, dft_band_filter, normalized_radius
 from mafnet_ros.model.cost_volume import groupwise_correlation_volume
+from mafnet_ros.model.loss import two_hot_cross_entropy
 from mafnet_ros.model.upsample import regression_confidence
 
 TABLE_I_PARAMS_M = {"baseline": 3.69, "affa": 3.81, "mafnet": 3.82}
@@ -218,6 +219,42 @@ def test_loss_uses_equation_3_and_valid_pixels():
     gt_out[..., :4, :] = 500.0  # beyond max disparity: ignored
     _, t2 = mafnet_loss({"d0": d0, "d1": d1}, gt_out, valid, 192)
     assert abs(float(t2["loss_d1"]) - 3.5) < 1e-6
+
+
+def test_two_hot_cross_entropy_by_hand():
+    """-(1 - f) log P(floor g) - f log P(floor g + 1) at D_gt^{1/4} = g; the top candidate takes all past it;
+    only mask4's pixels count; a uniform P costs log(D/4) whatever the target."""
+    p = torch.full((1, 48, 1, 3), 1e-3)
+    p[0, 3, 0, :], p[0, 4, 0, :], p[0, 47, 0, :] = 0.5, 0.25, 0.2
+    p = p / p.sum(1, keepdim=True)
+    cost = torch.log(p) + 7.0  # logits: any constant shift
+    gt4 = torch.tensor([3.25, 47.6, 10.0]).view(1, 1, 1, 3)
+    mask4 = torch.tensor([True, True, False]).view(1, 1, 1, 3)
+    want = [-(0.75 * math.log(p[0, 3, 0, 0]) + 0.25 * math.log(p[0, 4, 0, 0])), -math.log(p[0, 47, 0, 1])]
+    assert abs(float(two_hot_cross_entropy(cost, gt4, mask4)) - sum(want) / 2) < 1e-5
+    assert abs(float(two_hot_cross_entropy(cost, gt4, mask4, reduction="sum")) - sum(want)) < 1e-5
+    uniform = torch.zeros(1, 48, 1, 3)
+    assert abs(float(two_hot_cross_entropy(uniform, gt4, mask4)) - math.log(48)) < 1e-5
+
+
+def test_unimodal_weight_adds_the_two_hot_term_only_when_set():
+    g = torch.Generator().manual_seed(1)
+    out = {"d0": torch.rand(2, 1, 4, 4, generator=g) * 10, "d1": torch.rand(2, 1, 16, 16, generator=g) * 40,
+           "cost": torch.randn(2, 48, 4, 4, generator=g)}
+    gt = torch.rand(2, 1, 16, 16, generator=g) * 40
+    valid = torch.rand(2, 1, 16, 16, generator=g) < 0.6
+    plain, t0 = mafnet_loss(out, gt, valid, 192)
+    assert "loss_unimodal" not in t0
+    both, t1 = mafnet_loss(out, gt, valid, 192, unimodal_weight=0.2)
+    gt4, mask4 = gt[..., ::4, ::4] / 4, (valid & (gt > 0) & (gt < 192))[..., ::4, ::4]
+    lu = two_hot_cross_entropy(out["cost"], gt4, mask4)
+    assert abs(float(t1["loss_unimodal"]) - float(lu)) < 1e-6
+    assert abs(float(both) - float(plain) - 0.2 * float(lu)) < 1e-5
+    # DDP's rule holds for the term too: two halves over half the global counts average to the whole
+    counts = loss_pixel_counts(gt, valid, 192)
+    halves = [mafnet_loss({k: v[i:i + 1] for k, v in out.items()}, gt[i:i + 1], valid[i:i + 1], 192,
+                          pixel_counts=counts / 2, unimodal_weight=0.2)[0] for i in range(2)]
+    assert abs(float(sum(halves) / 2) - float(both)) < 1e-5
 
 
 def test_loss_with_global_pixel_counts_is_the_pooled_mean():

@@ -9,6 +9,7 @@ import time
 import numpy as np
 import pytest
 import torch
+import yaml
 
 from mafnet_ros.checkpoint import CheckpointError, read_checkpoint
 from mafnet_ros.inference import cpu_has_bf16
@@ -137,12 +138,16 @@ def test_config_layers_and_presets(tmp_path):
         resolve_config(build_parser().parse_args(["--config", str(tmp_path / "bad.yaml")]))
 
 
-@pytest.mark.parametrize("cpu_bf16", [False, pytest.param(True, marks=pytest.mark.skipif(
+@pytest.mark.parametrize("cpu_bf16,unimodal", [(False, 0.0), (False, 0.1), pytest.param(True, 0.0, marks=pytest.mark.skipif(
     not cpu_has_bf16(), reason="no native bf16 on this CPU"))])
-def test_short_training_run_lowers_the_loss(tmp_path, cpu_bf16):
+def test_short_training_run_lowers_the_loss(tmp_path, cpu_bf16, unimodal):
+    """Also with the optional two-hot term beside Eq. (3) (--unimodal-weight), which the run's config records."""
     torch.set_num_threads(1)
-    cfg = TrainConfig(out=str(tmp_path / "run"), steps=40, **{**TINY, "lr": 2e-3, "cpu_bf16": cpu_bf16})
+    cfg = TrainConfig(out=str(tmp_path / "run"), steps=40,
+                      **{**TINY, "lr": 2e-3, "cpu_bf16": cpu_bf16, "unimodal_weight": unimodal})
     summary = train(cfg, progress=False)
+    saved = yaml.safe_load((tmp_path / "run" / "config.yaml").read_text())
+    assert saved["unimodal_weight"] == unimodal
     losses = np.array(summary["losses"])
     assert summary["step"] == 40
     meta = read_checkpoint(tmp_path / "run" / "last.pt")["metadata"]
@@ -333,7 +338,8 @@ def test_cli_user_errors_are_one_line(tmp_path, capsys, monkeypatch):
             (["--device", "foo"], "unsupported device 'foo'"),
             (["--config", str(tmp_path / "none.yaml")], "none.yaml"),
             (["--stop-after", "0"], "--stop-after 0 must be >= 1"),
-            (["--large-disparity-fraction", "1.5"], "--large-disparity-fraction 1.5 must be in [0, 1]")]:
+            (["--large-disparity-fraction", "1.5"], "--large-disparity-fraction 1.5 must be in [0, 1]"),
+            (["--unimodal-weight", "-0.1"], "--unimodal-weight -0.1 must be a finite number >= 0")]:
         assert main(base + extra) == 2, extra
         err = capsys.readouterr().err
         assert reason in err and "Traceback" not in err, (extra, err)

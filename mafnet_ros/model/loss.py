@@ -35,12 +35,42 @@ def loss_pixel_counts(gt: torch.Tensor, valid: torch.Tensor, max_disparity: int)
     return torch.stack([mask4.sum(), mask.sum()]).float()
 
 
+def two_hot_cross_entropy(cost: torch.Tensor, gt4: torch.Tensor, mask4: torch.Tensor, reduction: str = "mean"):
+    """-sum_d T(d) log P(d) over the pixels of ``mask4``, P = Softmax(cost) (Eq. (2)), T the two-hot target:
+    1 - f on floor(D_gt^{1/4}), f on the next candidate (f the fraction; all on the top candidate past it).
+
+    T is the distribution on the two candidates nearest D_gt^{1/4} whose mean is D_gt^{1/4}, so the
+    term agrees with Eq. (3)'s D0 term at its optimum. Not in the paper; see :func:`mafnet_loss`.
+    cost: B x D/4 x h x w; gt4, mask4: B x 1 x h x w. ``reduction`` "sum" for DDP's global mean.
+    """
+    log_p = torch.log_softmax(cost.float(), 1)
+    top = cost.shape[1] - 1
+    g = gt4.clamp(0, top)
+    lo = g.floor().long().clamp(max=top)
+    hi = (lo + 1).clamp(max=top)
+    frac = g - lo.to(g.dtype)
+    nll = -((1 - frac) * log_p.gather(1, lo) + frac * log_p.gather(1, hi))
+    nll = nll[mask4]
+    if reduction == "sum":
+        return nll.sum()
+    return nll.mean() if nll.numel() else cost.sum() * 0
+
+
 def mafnet_loss(out: dict, gt: torch.Tensor, valid: torch.Tensor, max_disparity: int,
                 lambda0: float = 0.3, lambda1: float = 1.0,
-                pixel_counts: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
+                pixel_counts: torch.Tensor | None = None,
+                unimodal_weight: float = 0.0) -> tuple[torch.Tensor, dict]:
     """L = lambda0 SmoothL1(D0 - D_gt^{1/4}) + lambda1 SmoothL1(D1 - D_gt), Eq. (3).
 
     SmoothL1 with beta = 1 (PyTorch's default, the usual one in stereo; the paper gives none).
+
+    unimodal_weight > 0 adds unimodal_weight x :func:`two_hot_cross_entropy` over the D0 term's
+    pixels (needs ``out["cost"]``). Not in the paper, default off. Why it exists: Eq. (3) supervises
+    only the mean of P, and the shipped weights use that freedom (2026-12-22, v1.7: fewer than half
+    of the 48 candidates are ever the most probable, and its two top candidates are not adjacent on
+    43-45% of pixels; pixels whose truth lies at an unused candidate are 5 points less often within
+    1 px: notes/diag/confidence.py). The term asks P to put its mass where the matching cost of
+    Eq. (1) puts the evidence, as distribution losses in stereo do (e.g. AcfNet's unimodal target).
 
     gt: B x 1 x H x W disparity in pixels; valid: B x 1 x H x W bool. Only pixels with valid
     ground truth and 0 < gt < max_disparity count; each term is the mean over its valid pixels
@@ -62,4 +92,12 @@ def mafnet_loss(out: dict, gt: torch.Tensor, valid: torch.Tensor, max_disparity:
         l0 = F.smooth_l1_loss(d0[mask4], gt4[mask4], reduction="sum") / n[0]
         l1 = F.smooth_l1_loss(d1[mask], gt[mask], reduction="sum") / n[1]
     loss = lambda0 * l0 + lambda1 * l1
-    return loss, {"loss": loss.detach(), "loss_d0": l0.detach(), "loss_d1": l1.detach()}
+    terms = {"loss_d0": l0.detach(), "loss_d1": l1.detach()}
+    if unimodal_weight > 0:
+        if pixel_counts is None:
+            lu = two_hot_cross_entropy(out["cost"], gt4, mask4)
+        else:
+            lu = two_hot_cross_entropy(out["cost"], gt4, mask4, reduction="sum") / n[0]
+        loss = loss + unimodal_weight * lu
+        terms["loss_unimodal"] = lu.detach()
+    return loss, {"loss": loss.detach(), **terms}

@@ -102,8 +102,8 @@ class MAFNet(nn.Module):
             d0, prob = disparity_regression(fused.float())
             weights = torch.softmax(logits.float(), 1)
             d1 = self.upsampling.upsample(d0 * 4, weights)
-            if self.training:
-                return {"d0": d0, "d1": d1}
+            if self.training:  # the cost too: the logits of P, for the optional unimodal term (loss.py)
+                return {"d0": d0, "d1": d1, "cost": fused}
             if not aux:
                 return d1
             confidence = self.upsampling.upsample(regression_confidence(prob), weights)

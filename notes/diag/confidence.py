@@ -4,7 +4,8 @@
 
 At 1/4 resolution (D0 against the GT sampled at each cell's centre, errors in full-resolution px), on
 the real scene and on photo pairs 0, 5, ..., 45: the share of pixels whose P is bimodal (the two most
-probable candidates not adjacent, the second above 0.2) and how accurate they are; then, per
+probable candidates not adjacent, the second above 0.2) and how accurate they are, which candidates are
+ever the most probable, and whether pixels whose truth lies at an unused one are less accurate; then, per
 candidate score, its AUC for "D0 within 1 px" and "within 3 px" and the EPE left after dropping the
 lowest-scored 20% of pixels. Scores: the mass within +-k candidates of D0 (k = 1 was the shipped
 confidence before 2026-12-22), the peak probability, exp(-H(P)) (shipped since:
@@ -60,7 +61,7 @@ def scores(p: np.ndarray, d0: np.ndarray) -> dict:
 
 
 def study(name: str, pairs) -> None:
-    per_score, errors, bimodal, full_res = {}, [], [], []
+    per_score, errors, bimodal, full_res, argmax, truth, d1_errors = {}, [], [], [], [], [], []
     for left, right, gt, valid in pairs:
         d, c = est.predict_with_confidence(left, right)
         full_res.append((d, c, gt, valid))
@@ -74,10 +75,23 @@ def study(name: str, pairs) -> None:
         errors.append(4 * np.abs(d0 - gt[np.ix_(ys, xs)] / 4)[v])
         top2, p2 = np.sort(np.argsort(p, 0)[-2:], 0), np.sort(p, 0)[-2]
         bimodal.append(((top2[1] - top2[0] > 1) & (p2 > 0.2))[v])
+        argmax.append(p.argmax(0)[v])
+        truth.append(gt[np.ix_(ys, xs)][v] / 4)
+        d1_errors.append(np.abs(d - gt)[np.ix_(ys, xs)][v])
     e, bi = np.concatenate(errors), np.concatenate(bimodal)
     n_estimates = sum((valid & np.isfinite(d)).sum() for d, _, _, valid in full_res)
     print(f"{name}: {len(e)} 1/4-resolution pixels, within 1 px {(e <= 1).mean():.1%}; bimodal {bi.mean():.1%}, "
           f"{(e[bi] <= 1).mean():.1%} of them within 1 px")
+    # which candidates P uses at all, and whether the truth lying at an unused one costs accuracy
+    share = np.bincount(np.concatenate(argmax), minlength=captured["p"].shape[0]) / len(e)
+    g, e1 = np.concatenate(truth), np.concatenate(d1_errors)
+    nearest = np.minimum(np.round(g).astype(int), len(share) - 1)
+    band = (g >= 1) & (g < 30)
+    print(f"  candidates that are the argmax of >= 1% of pixels: {(share >= 0.01).sum()} of {len(share)}; of < 0.2%: "
+          f"{np.flatnonzero(share < 0.002)[:24].tolist()}...")
+    for label, m in (("an active", band & (share[nearest] >= 0.01)), ("an unused", band & (share[nearest] < 0.002))):
+        print(f"  truth (4-120 px) nearest {label} candidate: {m.sum()} px, D1 error median {np.nanmedian(e1[m]):.3f} px, "
+              f"within 1 px {np.nanmean(e1[m] <= 1):.1%}")
     for t in (0.0, 0.1, 0.2, 0.3, 0.5):
         kept_e = np.concatenate([np.abs(d - gt)[valid & np.isfinite(d) & (c >= t)] for d, c, gt, valid in full_res])
         print(f"  full resolution, confidence >= {t}: {len(kept_e) / n_estimates:.1%} of the estimates kept, EPE "
