@@ -90,8 +90,9 @@ def study(name: str, pairs) -> None:
     print(f"  candidates that are the argmax of >= 1% of pixels: {(share >= 0.01).sum()} of {len(share)}; of < 0.2%: "
           f"{np.flatnonzero(share < 0.002)[:24].tolist()}...")
     for label, m in (("an active", band & (share[nearest] >= 0.01)), ("an unused", band & (share[nearest] < 0.002))):
-        print(f"  truth (4-120 px) nearest {label} candidate: {m.sum()} px, D1 error median {np.nanmedian(e1[m]):.3f} px, "
-              f"within 1 px {np.nanmean(e1[m] <= 1):.1%}")
+        if m.any():
+            print(f"  truth (4-120 px) nearest {label} candidate: {m.sum()} px, D1 error median {np.nanmedian(e1[m]):.3f} "
+                  f"px, within 1 px {np.nanmean(e1[m] <= 1):.1%}")
     for t in (0.0, 0.1, 0.2, 0.3, 0.5):
         kept_e = np.concatenate([np.abs(d - gt)[valid & np.isfinite(d) & (c >= t)] for d, c, gt, valid in full_res])
         print(f"  full resolution, confidence >= {t}: {len(kept_e) / n_estimates:.1%} of the estimates kept, EPE "
