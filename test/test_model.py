@@ -231,10 +231,10 @@ def test_two_hot_cross_entropy_by_hand():
     gt4 = torch.tensor([3.25, 47.6, 10.0]).view(1, 1, 1, 3)
     mask4 = torch.tensor([True, True, False]).view(1, 1, 1, 3)
     want = [-(0.75 * math.log(p[0, 3, 0, 0]) + 0.25 * math.log(p[0, 4, 0, 0])), -math.log(p[0, 47, 0, 1])]
-    assert abs(float(two_hot_cross_entropy(cost, gt4, mask4)) - sum(want) / 2) < 1e-5
-    assert abs(float(two_hot_cross_entropy(cost, gt4, mask4, reduction="sum")) - sum(want)) < 1e-5
+    assert abs(float(two_hot_cross_entropy(cost, gt4, mask4).mean()) - sum(want) / 2) < 1e-5
+    assert abs(float(two_hot_cross_entropy(cost, gt4, mask4).sum()) - sum(want)) < 1e-5
     uniform = torch.zeros(1, 48, 1, 3)
-    assert abs(float(two_hot_cross_entropy(uniform, gt4, mask4)) - math.log(48)) < 1e-5
+    assert abs(float(two_hot_cross_entropy(uniform, gt4, mask4).mean()) - math.log(48)) < 1e-5
 
 
 def test_unimodal_weight_adds_the_two_hot_term_only_when_set():
@@ -247,7 +247,7 @@ def test_unimodal_weight_adds_the_two_hot_term_only_when_set():
     assert "loss_unimodal" not in t0
     both, t1 = mafnet_loss(out, gt, valid, 192, unimodal_weight=0.2)
     gt4, mask4 = gt[..., ::4, ::4] / 4, (valid & (gt > 0) & (gt < 192))[..., ::4, ::4]
-    lu = two_hot_cross_entropy(out["cost"], gt4, mask4)
+    lu = two_hot_cross_entropy(out["cost"], gt4, mask4).mean()
     assert abs(float(t1["loss_unimodal"]) - float(lu)) < 1e-6
     assert abs(float(both) - float(plain) - 0.2 * float(lu)) < 1e-5
     # DDP's rule holds for the term too: two halves over half the global counts average to the whole

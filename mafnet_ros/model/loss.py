@@ -35,13 +35,13 @@ def loss_pixel_counts(gt: torch.Tensor, valid: torch.Tensor, max_disparity: int)
     return torch.stack([mask4.sum(), mask.sum()]).float()
 
 
-def two_hot_cross_entropy(cost: torch.Tensor, gt4: torch.Tensor, mask4: torch.Tensor, reduction: str = "mean"):
-    """-sum_d T(d) log P(d) over the pixels of ``mask4``, P = Softmax(cost) (Eq. (2)), T the two-hot target:
-    1 - f on floor(D_gt^{1/4}), f on the next candidate (f the fraction; all on the top candidate past it).
+def two_hot_cross_entropy(cost: torch.Tensor, gt4: torch.Tensor, mask4: torch.Tensor) -> torch.Tensor:
+    """-sum_d T(d) log P(d) at each pixel of ``mask4`` (1-D), P = Softmax(cost) (Eq. (2)), T the two-hot
+    target: 1 - f on floor(D_gt^{1/4}), f on the next candidate (f the fraction; all on the top candidate past it).
 
     T is the distribution on the two candidates nearest D_gt^{1/4} whose mean is D_gt^{1/4}, so the
     term agrees with Eq. (3)'s D0 term at its optimum. Not in the paper; see :func:`mafnet_loss`.
-    cost: B x D/4 x h x w; gt4, mask4: B x 1 x h x w. ``reduction`` "sum" for DDP's global mean.
+    cost: B x D/4 x h x w; gt4, mask4: B x 1 x h x w.
     """
     log_p = torch.log_softmax(cost.float(), 1)
     top = cost.shape[1] - 1
@@ -49,11 +49,7 @@ def two_hot_cross_entropy(cost: torch.Tensor, gt4: torch.Tensor, mask4: torch.Te
     lo = g.floor().long().clamp(max=top)
     hi = (lo + 1).clamp(max=top)
     frac = g - lo.to(g.dtype)
-    nll = -((1 - frac) * log_p.gather(1, lo) + frac * log_p.gather(1, hi))
-    nll = nll[mask4]
-    if reduction == "sum":
-        return nll.sum()
-    return nll.mean() if nll.numel() else cost.sum() * 0
+    return -((1 - frac) * log_p.gather(1, lo) + frac * log_p.gather(1, hi))[mask4]
 
 
 def mafnet_loss(out: dict, gt: torch.Tensor, valid: torch.Tensor, max_disparity: int,
@@ -94,10 +90,8 @@ def mafnet_loss(out: dict, gt: torch.Tensor, valid: torch.Tensor, max_disparity:
     loss = lambda0 * l0 + lambda1 * l1
     terms = {"loss_d0": l0.detach(), "loss_d1": l1.detach()}
     if unimodal_weight > 0:
-        if pixel_counts is None:
-            lu = two_hot_cross_entropy(out["cost"], gt4, mask4)
-        else:
-            lu = two_hot_cross_entropy(out["cost"], gt4, mask4, reduction="sum") / n[0]
+        nll = two_hot_cross_entropy(out["cost"], gt4, mask4)  # each pixel's; pooled as the D0 term is
+        lu = nll.sum() / (n[0] if pixel_counts is not None else max(nll.numel(), 1))
         loss = loss + unimodal_weight * lu
         terms["loss_unimodal"] = lu.detach()
     return loss, {"loss": loss.detach(), **terms}
