@@ -7,8 +7,8 @@
 # weights on the three sets the model card reports, plus the real scene --dense; compare
 # /tmp/judge/cand/*/results.md with /tmp/judge/shipped/*/results.md. If better on the synthetic
 # sets: .venv/bin/python notes/weights/ship.py RUN mafnet_ros/weights/mafnet.pt STAGE VERSION "COMMAND" /tmp/judge/cand
-# then the model card (README.md; the stage paragraph and old rows go to HISTORY.md), README "Accuracy today" and its
-# confidence_threshold numbers (notes/diag/confidence.py: they depend on the weights), notes/eval/*.{md,json}.
+# then `bash notes/weights/regen_eval.sh VERSION` (notes/eval/*), the model card (README.md; the stage paragraph and old rows go to HISTORY.md), README "Accuracy today" and its
+# confidence_threshold numbers (notes/diag/confidence.py: they depend on the weights).
 set -eu
 RUN=$1 STAGE=$2 VERSION=$3 COMMAND=$4
 PY=.venv/bin/python
