@@ -639,7 +639,11 @@ def test_diagnostics_level_says_when_frames_fail_or_depth_is_skipped(ros, random
             probe.send(l, r, li, ri)
         st = status_when(suspect, lambda st: "suspect calibration" in st.message)
         assert st.level == DiagnosticStatus.WARN and "not one rectified pair" in st.message, st.message
-        assert probe.wait_for(1060 * S, "depth/image", timeout=5.0) is not None
+        # the node keeps only the newest pending pair, so which of the suspect frames it ran is timing
+        def suspect_depth():
+            with probe._lock:
+                return any(1060 <= m.header.stamp.sec < 1100 for m in probe.received["depth/image"])
+        assert wait_until(suspect_depth, timeout=5.0), "no depth published for a suspect-calibration frame"
 
         st = status_when(lambda k: probe.send(*frame(left, right, (1100 + k) * S)),
                          lambda st: st.level == DiagnosticStatus.OK)
