@@ -16,13 +16,13 @@ src, dst, version = pathlib.Path(sys.argv[1]), sys.argv[2], sys.argv[3]
 root = str(pathlib.Path.cwd()) + "/"
 name = f"MAFNet v{version} (shipped)"
 md = (src / "results.md").read_text().replace("MAFNet (mafnet.pt)", name).replace(root, "")
-pathlib.Path(dst + ".md").write_text(md)
 d = json.loads((src / "results.json").read_text())
 d["methods"] = {(name if k == "MAFNet (mafnet.pt)" else k): v for k, v in d["methods"].items()}
+assert name in md and name in d["methods"], f"no 'MAFNet (mafnet.pt)' row in {src}: notes/eval left as it was"
 if isinstance(d.get("checkpoint"), str):
     d["checkpoint"] = d["checkpoint"].replace(root, "")
+pathlib.Path(dst + ".md").write_text(md)
 pathlib.Path(dst + ".json").write_text(json.dumps(d, indent=1) + "\n")
-assert name in md and name in d["methods"], f"no 'MAFNet (mafnet.pt)' row in {src}"
 PY
 done
 git diff --stat notes/eval
