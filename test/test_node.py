@@ -646,19 +646,31 @@ def test_diagnostics_level_says_when_frames_fail_or_depth_is_skipped(ros, random
         assert wait_until(suspect_depth, timeout=5.0), "no depth published for a suspect-calibration frame"
 
         st = status_when(lambda k: probe.send(*frame(left, right, (1100 + k) * S)),
-                         lambda st: st.level == DiagnosticStatus.OK)
+                         lambda st: st.level == DiagnosticStatus.OK and st.message == "running")
         assert st.level == DiagnosticStatus.OK and st.message == "running", st.message
         # depth not asked for: a camera_info of other images is no reason to warn
         assert Params(probe, "/t_diaglevel/mafnet_stereo").set("publish_depth", False).successful
         st = status_when(lambda k: probe.send(*frame(left, right, (1200 + k) * S, infos=small)),
                          lambda st: st.level != DiagnosticStatus.OK, timeout=4.0)
-        assert st.level == DiagnosticStatus.OK and st.message == "running", st.message
+        # (a loaded machine may end a 1 s period with the frame still in inference: "busy", still OK)
+        assert st.level == DiagnosticStatus.OK and (st.message == "running" or st.message.startswith("busy")), st.message
         # a driver that never sets header.stamp: the first frame is published, the rest repeat its
         # stamp and are dropped, which is ERROR saying why (not "idle" at OK)
         st = status_when(lambda k: probe.send(*frame(left, right, 5000 * S)),
                          lambda st: st.level == DiagnosticStatus.ERROR)
         assert st.level == DiagnosticStatus.ERROR and "none published" in st.message, st.message
         assert "dropped for their stamps" in st.message and "repeated or unset header.stamp" in st.message
+        # inference slower than the 1 s period: frames arrive, none finishes in it: OK, "busy", not "idle"
+        real_predict = StereoEstimator.predict_with_confidence
+
+        def slow_predict(self, *args):
+            time.sleep(2.5)
+            return real_predict(self, *args)
+        with monkeypatch.context() as m:
+            m.setattr(StereoEstimator, "predict_with_confidence", slow_predict)
+            st = status_when(lambda k: probe.send(*frame(left, right, (6000 + k) * S)),
+                             lambda st: st.message.startswith("busy"))
+        assert st.level == DiagnosticStatus.OK and st.message.startswith("busy: no frame finished"), st.message
 
 
 def test_model_swap_mid_stream_keeps_live_settings(ros, random_checkpoint, est, tmp_path, monkeypatch):
