@@ -653,9 +653,13 @@ class MafnetStereoNode(Node):
         sync_dropped = self.sync_dropped
         est = self._pipeline.estimator
         latency = latency_stats(p["latency"]).get("mean_ms", float("nan"))
-        level, message = DiagnosticStatus.OK, "running" if p["outputs"] else "idle"
-        if not p["outputs"] and p["pairs"]:  # frames synchronised, but the one in inference did not finish yet
+        level = DiagnosticStatus.OK
+        if p["outputs"]:
+            message = "running"
+        elif p["pairs"]:  # frames synchronised, but the one in inference did not finish in this period
             message = f"busy: no frame finished in the last {dt:.1f} s (inference slower than that)"
+        else:
+            message = "idle"
         if p["suspect_calibration"]:  # depth is computed, but from a calibration that looks wrong
             level, message = DiagnosticStatus.WARN, f"suspect calibration: {p['suspect_calibration']}"
         if p["no_depth"]:
