@@ -68,6 +68,7 @@ class TrainConfig:
     synthetic_size: list = field(default_factory=lambda: [320, 640])
     photo_fraction: float = 0.7
     large_disparity_fraction: float = 0.0  # synthetic scenes reaching past max_disparity / 2 (SyntheticStereo)
+    floor_fraction: float = 0.0  # synthetic scenes given a weakly textured ground plane (SyntheticStereo)
     jpeg_prob: float = 0.0  # share of training pairs JPEG-compressed (Augmentor): not in the paper's recipe
     lr: float = 8e-4
     weight_decay: float = 1e-4
@@ -176,9 +177,10 @@ def config_problem(cfg: TrainConfig) -> str | None:
     if any(name.startswith("synthetic") for name in cfg.datasets) and (h > cfg.synthetic_size[0] or w > cfg.synthetic_size[1]):
         return (f"--crop {h} {w} is larger than the synthetic scenes ({cfg.synthetic_size[0]} x {cfg.synthetic_size[1]}, "
                 f"--synthetic-size): the crop would be mostly padding")
-    if not 0 <= cfg.jpeg_prob <= 1 or not 0 <= cfg.photo_fraction <= 1 or not 0 <= cfg.large_disparity_fraction <= 1:
-        return (f"--jpeg-prob {cfg.jpeg_prob}, --photo-fraction {cfg.photo_fraction} and --large-disparity-fraction "
-                f"{cfg.large_disparity_fraction} must be in [0, 1]")
+    fractions = {"--jpeg-prob": cfg.jpeg_prob, "--photo-fraction": cfg.photo_fraction,
+                 "--large-disparity-fraction": cfg.large_disparity_fraction, "--floor-fraction": cfg.floor_fraction}
+    if bad := [f"{k} {v}" for k, v in fractions.items() if not 0 <= v <= 1]:
+        return ", ".join(bad) + " must be in [0, 1]"
     if not (cfg.unimodal_weight >= 0 and math.isfinite(cfg.unimodal_weight)):
         return f"--unimodal-weight {cfg.unimodal_weight} must be a finite number >= 0"
     if cfg.train_split not in ("train", "all"):
@@ -272,6 +274,7 @@ def build_training_data(cfg: TrainConfig):
             base = SyntheticStereo(family=family, split="train", seed=cfg.seed, size=(h, w), length=10_000_000,
                                    photo_fraction=cfg.photo_fraction,
                                    large_disparity_fraction=cfg.large_disparity_fraction,
+                                   floor_fraction=cfg.floor_fraction,
                                    max_disparity=float(min(cfg.max_disparity, int(0.75 * w))))
             base.preload()  # before DataLoader workers fork, so they share the segmented photos
         else:
@@ -787,6 +790,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--photo-fraction", dest="photo_fraction", type=float)
     p.add_argument("--large-disparity-fraction", dest="large_disparity_fraction", type=float,
                    help="share of synthetic training scenes whose disparities reach past max-disparity/2 (default 0)")
+    p.add_argument("--floor-fraction", dest="floor_fraction", type=float,
+                   help="share of synthetic training scenes given a weakly textured ground plane across the left "
+                        "border (default 0)")
     p.add_argument("--jpeg-prob", dest="jpeg_prob", type=float,
                    help="share of training pairs JPEG-compressed at quality 70-95 (compressed image topics)")
     p.add_argument("--unimodal-weight", dest="unimodal_weight", type=float,

@@ -60,11 +60,13 @@ def test_right_view_has_no_subpixel_bias(family):
     assert max(abs(b) for b in bias) < 0.02, f"best shift by quarter of frac(d): {bias}"
 
 
-@pytest.mark.parametrize("family", ["layered", "photo"])
-def test_gt_reproduces_left_view_by_warping(family):
+@pytest.mark.parametrize("family,floor", [("layered", 0.0), ("photo", 0.0), ("layered", 1.0), ("photo", 1.0)])
+def test_gt_reproduces_left_view_by_warping(family, floor):
     """The clean right view sampled at x - d(x) reproduces the left view, to sub-pixel accuracy:
-    exact up to bilinear re-sampling, and clearly better than the GT shifted by +-0.5 px."""
-    ds = SyntheticStereo(family=family, size=(96, 192), max_disparity=64, photometric=False, seed=5)
+    exact up to bilinear re-sampling, and clearly better than the GT shifted by +-0.5 px; with a
+    floor composited into every scene too."""
+    ds = SyntheticStereo(family=family, size=(96, 192), max_disparity=64, photometric=False, seed=5,
+                         floor_fraction=floor)
     for i in range(4):
         s = ds[i]
         good, minus, plus, wrong = _warp_errors(s, (0, -0.5, 0.5, 2))
@@ -223,6 +225,36 @@ def test_large_disparity_fraction_reaches_past_half_the_range():
     assert np.median([ds[i]["disparity"].max() for i in range(8)]) > 96
     with pytest.raises(ValueError, match="large_disparity_fraction"):
         SyntheticStereo(large_disparity_fraction=1.5)
+
+
+def test_floor_fraction_adds_a_ground_plane_across_the_left_border():
+    """floor_fraction 1: the scenes' lower rows are a plane growing downwards that reaches the image's
+    left border, where its pixels have no match (occluded), and the right view shows it where visible
+    (the warping test above checks its texture). 0, the default, draws nothing: the same samples."""
+    plain = SyntheticStereo(family="mixed", size=(128, 256), seed=4, max_disparity=96, photometric=False)
+    np.testing.assert_array_equal(plain[0]["left"], SyntheticStereo(
+        family="mixed", size=(128, 256), seed=4, max_disparity=96, photometric=False, floor_fraction=0.0)[0]["left"])
+    ds = SyntheticStereo(family="mixed", size=(128, 256), seed=4, max_disparity=96, photometric=False, floor_fraction=1.0)
+    floors = 0
+    for i in range(12):
+        s, p = ds[i], plain[i]
+        d, occ = s["disparity"], s["occlusion"]
+        changed = np.abs(d - p["disparity"]) > 1e-3
+        if not changed.any():
+            continue  # a range too narrow for a floor
+        floors += 1
+        ys, xs = np.nonzero(changed)
+        (a, b, c), *_ = np.linalg.lstsq(np.stack([np.ones_like(xs), xs, ys], 1).astype(float), d[ys, xs], rcond=None)
+        assert np.abs(a + b * xs + c * ys - d[ys, xs]).max() < 1e-3  # one plane
+        assert c > 0 and abs(b) <= 0.015 + 1e-6  # nearer below, a little roll at most
+        assert ys.max() == 127  # it reaches the bottom
+        assert d.min() >= 0 and d.max() < 96
+        border = changed & (np.arange(256)[None] < d)
+        assert border.any() and occ[border].all()
+        assert (changed & ~occ).sum() > 0.3 * changed.sum()  # and most of it is seen by the right view
+    assert floors >= 8
+    with pytest.raises(ValueError, match="floor_fraction"):
+        SyntheticStereo(floor_fraction=-0.1)
 
 
 def test_family_mix():

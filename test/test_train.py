@@ -76,8 +76,8 @@ def test_mixed_training_data_draws_fresh_augmentations(tmp_path):
     assert sorted(build_validation_data(cfg)) == ["layered", "photo"]  # train_split all: nothing held out
 
 
-def test_large_disparity_fraction_reaches_the_training_scenes_only(monkeypatch):
-    """--large-disparity-fraction shapes the synthetic training scenes; validation keeps the
+def test_large_disparity_and_floor_fractions_reach_the_training_scenes_only(monkeypatch):
+    """--large-disparity-fraction and --floor-fraction shape the synthetic training scenes; validation keeps the
     generator's default distribution (it measures the same thing in every run)."""
     import mafnet_ros.data as data
 
@@ -86,17 +86,18 @@ def test_large_disparity_fraction_reaches_the_training_scenes_only(monkeypatch):
     class Recording(data.SyntheticStereo):
         def __init__(self, *a, **kw):
             super().__init__(*a, **kw)
-            made.append((self.split, self.large_disparity_fraction))
+            made.append((self.split, self.large_disparity_fraction, self.floor_fraction))
 
         def preload(self):
             return self
 
     monkeypatch.setattr(data, "SyntheticStereo", Recording)
-    cfg = resolve_config(build_parser().parse_args(["--preset", "synthetic-cpu", "--large-disparity-fraction", "0.3"]))
-    assert cfg.large_disparity_fraction == 0.3
+    cfg = resolve_config(build_parser().parse_args(["--preset", "synthetic-cpu", "--large-disparity-fraction", "0.3",
+                                                    "--floor-fraction", "0.25"]))
+    assert cfg.large_disparity_fraction == 0.3 and cfg.floor_fraction == 0.25
     build_training_data(cfg)
     build_validation_data(cfg)
-    assert made == [("train", 0.3), ("val", 0.0), ("val", 0.0)]
+    assert made == [("train", 0.3, 0.25), ("val", 0.0, 0.0), ("val", 0.0, 0.0)]
     # build_dataset's synthetic names train on the generator with the run's settings too (they got its
     # defaults: seed 0, 256x512), and add no validation set beside the two families'
     made.clear()
@@ -339,6 +340,7 @@ def test_cli_user_errors_are_one_line(tmp_path, capsys, monkeypatch):
             (["--config", str(tmp_path / "none.yaml")], "none.yaml"),
             (["--stop-after", "0"], "--stop-after 0 must be >= 1"),
             (["--large-disparity-fraction", "1.5"], "--large-disparity-fraction 1.5 must be in [0, 1]"),
+            (["--floor-fraction", "-1"], "--floor-fraction -1.0 must be in [0, 1]"),
             (["--unimodal-weight", "-0.1"], "--unimodal-weight -0.1 must be a finite number >= 0")]:
         assert main(base + extra) == 2, extra
         err = capsys.readouterr().err

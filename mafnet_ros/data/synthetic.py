@@ -441,6 +441,81 @@ def _thin_mask(rng, h, w):
     return m
 
 
+def _floor_texture(rng, h, w, photos):
+    """A weakly textured floor in its own (world) coordinates, HxWx3 float32: a grey-ish base colour,
+    fine grain of a few grey levels, low-frequency stains and shading, sometimes a photo at low contrast
+    (concrete, linoleum, asphalt: what the real scene's floor is, and where matching finds spurious minima)."""
+    base = rng.uniform(50, 210) * (1 + rng.uniform(-0.12, 0.12, 3)).astype(np.float32)
+    grain = _fractal_noise(rng, h, w, 1, base=int(rng.integers(max(h, w) // 6, max(h, w) // 2 + 2)),
+                           persistence=rng.uniform(0.5, 0.8)) - 0.5
+    stains = _fractal_noise(rng, h, w, 1, base=int(rng.integers(2, 7))) - 0.5
+    tex = base + rng.uniform(4, 24) * grain + rng.uniform(0, 50) * stains
+    if rng.random() < 0.3:
+        photo = _photo_texture(rng, photos, h, w)
+        tex = tex + rng.uniform(0.05, 0.3) * (photo - photo.mean((0, 1)))
+    return tex.astype(np.float32)
+
+
+def _add_floor(rng, left, right, disp, disp_r, hit_r, lo, hi, photos):
+    """Composite a ground plane into a rendered scene, z-buffered in both views (in place).
+
+    The floor covers rows y >= y_top of the whole canvas, so it crosses the left border, where its
+    pixels have no match, as the real scene's floor does (the pixels the shipped weights' candidates
+    lose: `notes/diag/border.py`). Its disparity is a plane d = a + b x + c y growing downwards (c > 0;
+    |b| <= 0.015: a little camera roll). Its texture is perspective-mapped from world coordinates
+    (u, v) = (s_u (x - x0) / d, s_v / d), so it is foreshortened towards the top as a real floor is, and the
+    right pixel xr shows the world point of the left pixel x = (xr + a + c y) / (1 - b): both views
+    sample one surface (cubic, as the families do). s_v = f s_u (f: a focal length of 0.6-1.2 W) makes
+    the texture isotropic on the floor; s_u puts about one texel per pixel on the nearest rows, and the
+    farther rows read a mip level of the texture by their footprint, so nothing aliases. The floor
+    wins a pixel where it is nearer than the scene (right view: than what the scene shows there,
+    disocclusion fills included, which hide nothing nearer). Our choice, not the paper's.
+    """
+    h, w = disp.shape
+    wc = w + int(np.ceil(hi)) + 2
+    y_top = int(rng.uniform(0.25, 0.8) * h)
+    d_bot = rng.uniform(lo + 0.3 * (hi - lo), hi)
+    d_top = min(max(lo + (d_bot - lo) * rng.uniform(0.0, 0.6), 1.0, lo), (d_bot - 1) / 1.3)
+    if d_top < max(lo, 0.5):  # the range is too narrow for a floor (it needs d_bot >= 1.3 d_top + 1)
+        return
+    c = (d_bot - d_top) / (h - 1 - y_top)
+    b = rng.uniform(-1, 1) * min(0.015, min(0.25 * (d_top - lo), hi - d_bot) / (wc / 2))
+    a = d_top - c * y_top - b * wc / 2
+    d_min, d_max = d_top - abs(b) * wc / 2, d_bot + abs(b) * wc / 2  # inside [lo, hi]
+    yy, xx = np.mgrid[y_top:h, 0:w].astype(np.float64)
+    f = rng.uniform(0.6, 1.2) * w  # the camera's focal length, px: the world texture is isotropic in (X, Z)
+    s_u = rng.uniform(0.5, 1.5) * d_max ** 2 / (f * c)  # about one texel per pixel at the nearest row
+    s_v, x0 = f * s_u, wc / 2
+    u0, v0 = -s_u * x0 / d_min - 4, s_v / d_max - 4
+    size = (int(s_v / d_min - v0) + 5, int(2 * s_u * x0 / d_min) + 9)
+    if max(size) > 4096:  # a floor seen almost edge-on over a wide range: skip rather than build it
+        return
+    levels = [_floor_texture(rng, *size, photos)]
+    while min(levels[-1].shape[:2]) > 16 and len(levels) < 8:
+        levels.append(cv2.pyrDown(levels[-1]))
+    for view, x, depth, hit in ((left, xx, disp, None), (right, (xx + a + c * yy) / (1 - b), disp_r, hit_r)):
+        d = a + b * x + c * yy
+        u, v = s_u * (x - x0) / d - u0, s_v / d - v0
+        # mip level from the footprint (texels per pixel: u grows as 1 / d across, v as 1 / d^2 down)
+        lvl = np.clip(np.log2(np.maximum(np.maximum(s_u / d, s_v * c / d ** 2), 1.0)), 0, len(levels) - 1)
+        lo_l = np.floor(lvl).astype(int)
+        samp = np.zeros(d.shape + (3,), np.float32)
+        for l in np.unique(np.concatenate([lo_l.ravel(), np.minimum(lo_l + 1, len(levels) - 1).ravel()])):
+            wgt = np.where(lo_l == l, 1 - (lvl - lo_l), 0) + np.where(np.minimum(lo_l + 1, len(levels) - 1) == l,
+                                                                       lvl - lo_l, 0)
+            if not wgt.any():
+                continue
+            sl = cv2.remap(levels[l], (u / 2 ** l).astype(np.float32), (v / 2 ** l).astype(np.float32),
+                           cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT_101)
+            samp += wgt[..., None].astype(np.float32) * sl
+        d = d.astype(np.float32)
+        win = d > (depth[y_top:] if hit is None else np.where(hit[y_top:], depth[y_top:], -np.inf))
+        np.copyto(view[y_top:], samp, where=win[..., None])
+        np.copyto(depth[y_top:], d, where=win)
+        if hit is not None:
+            hit[y_top:] |= win
+
+
 def _fit_plane(rng, d_center, cx, cy, extent, lo, hi, slope):
     """Plane (a, b, c) with d = a + b x + c y, random slants |b|, |c| <= slope, inside [lo, hi] over the extent.
 
@@ -584,10 +659,16 @@ class SyntheticStereo:
     weights for candidates near D learn only from pixels that reach them, with their match in the
     crop. With hi log-uniform, 9% of scenes reach 144 px at all, and v1.0 fails every visible pixel
     beyond it (`notes/diag/bins.py CKPT synthetic-photo eval`: gt 144-192 px EPE 36, Bad-3 100%).
+
+    ``floor_fraction`` (default 0, no extra draw: the default streams are unchanged) is the share of
+    scenes, of either family, given a weakly textured ground plane across the image's lower rows and
+    its left border (`_add_floor`). Our choice, not the paper's: on the real scene, the candidates
+    after v1.7 lost all they lost at the floor's left border, where they take spurious matches.
     """
 
     def __init__(self, family="mixed", split="train", seed=0, size=(256, 512), length=10000,
-                 photo_fraction=0.7, max_disparity=192.0, photometric=True, large_disparity_fraction=0.0):
+                 photo_fraction=0.7, max_disparity=192.0, photometric=True, large_disparity_fraction=0.0,
+                 floor_fraction=0.0):
         if family not in ("layered", "photo", "mixed"):
             raise ValueError(f"family must be 'layered', 'photo' or 'mixed', got {family!r}")
         if split not in _SPLITS:
@@ -603,6 +684,9 @@ class SyntheticStereo:
         if not 0 <= large_disparity_fraction <= 1:
             raise ValueError(f"large_disparity_fraction {large_disparity_fraction} must be in [0, 1]")
         self.large_disparity_fraction = float(large_disparity_fraction)
+        if not 0 <= floor_fraction <= 1:
+            raise ValueError(f"floor_fraction {floor_fraction} must be in [0, 1]")
+        self.floor_fraction = float(floor_fraction)
         self.max_disparity = float(max_disparity)
         self.photometric = bool(photometric)
         self.photos = TRAIN_PHOTOS if split == "train" else VAL_PHOTOS
@@ -635,6 +719,8 @@ class SyntheticStereo:
         lo, hi = _sample_range(rng, self.max_disparity, self.large_disparity_fraction)
         render = self._render_photo if family == "photo" else self._render_layered
         left, right, disp, disp_r, hit_r = render(rng, lo, hi)
+        if self.floor_fraction > 0 and rng.random() < self.floor_fraction:  # no draw at 0: streams unchanged
+            _add_floor(rng, left, right, disp, disp_r, hit_r, lo, hi, self.photos)
         occ = _occlusion(disp, disp_r, hit_r)
         if self.photometric:
             cam_l, cam_r = _camera_pair(rng)
