@@ -498,16 +498,13 @@ def _add_floor(rng, left, right, disp, disp_r, hit_r, lo, hi, photos):
         u, v = s_u * (x - x0) / d - u0, s_v / d - v0
         # mip level from the footprint (texels per pixel: u grows as 1 / d across, v as 1 / d^2 down)
         lvl = np.clip(np.log2(np.maximum(np.maximum(s_u / d, s_v * c / d ** 2), 1.0)), 0, len(levels) - 1)
-        lo_l = np.floor(lvl).astype(int)
+        below = np.floor(lvl).astype(int)
+        above, t = np.minimum(below + 1, len(levels) - 1), (lvl - below)[..., None].astype(np.float32)
         samp = np.zeros(d.shape + (3,), np.float32)
-        for l in np.unique(np.concatenate([lo_l.ravel(), np.minimum(lo_l + 1, len(levels) - 1).ravel()])):
-            wgt = np.where(lo_l == l, 1 - (lvl - lo_l), 0) + np.where(np.minimum(lo_l + 1, len(levels) - 1) == l,
-                                                                       lvl - lo_l, 0)
-            if not wgt.any():
-                continue
-            sl = cv2.remap(levels[l], (u / 2 ** l).astype(np.float32), (v / 2 ** l).astype(np.float32),
+        for l in np.unique(np.concatenate([below.ravel(), above.ravel()])):  # blend the two levels around lvl
+            at = cv2.remap(levels[l], (u / 2 ** l).astype(np.float32), (v / 2 ** l).astype(np.float32),
                            cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT_101)
-            samp += wgt[..., None].astype(np.float32) * sl
+            samp += np.where((below == l)[..., None], 1 - t, 0) * at + np.where((above == l)[..., None], t, 0) * at
         d = d.astype(np.float32)
         win = d > (depth[y_top:] if hit is None else np.where(hit[y_top:], depth[y_top:], -np.inf))
         np.copyto(view[y_top:], samp, where=win[..., None])
