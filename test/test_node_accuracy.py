@@ -33,10 +33,10 @@ from ros_helpers import camera_infos, compressed_msg, image_msg, running
 # JPEG, Bad-3 26.2% / 26.3%. v1.6 (2026-12-20): 5.00 px raw, 4.66 JPEG, Bad-3 25.2% / 25.4%. v1.7
 # (2026-12-21): 6.31 px raw, 4.79 JPEG, Bad-3 25.6% / 25.9%; the raw EPE's rise is the one pair both fail (the
 # ambiguous background, the 4th pair: 28.3 -> 43.7 px offline; of the other 11, 3 better, 3 worse by up to 1.2 px,
-# 5 level).
+# 5 level). v1.8 (2026-12-25): 5.23 px raw, 4.36 JPEG, Bad-3 25.2% / 25.6%; the bound is v1.8 plus ~25%.
 # Tighten the bound when better weights ship.
 PAIRS = 12
-EPE_BOUND = 7.0
+EPE_BOUND = 6.5
 # The same pairs JPEG-compressed (OpenCV quality 95) through image_transport compressed may raise
 # Bad-3 by at most this many percentage points. Bad-3, not EPE: on 4 pairs JPEG's EPE cost is a
 # few pixels with huge errors (on the first 4 pairs, v0.9: EPE 7.06 -> 9.68 px while Bad-3 went 38.5 -> 38.9%; v0.8

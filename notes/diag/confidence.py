@@ -17,6 +17,8 @@ estimates (the node's and StereoEstimator's confidence) and their EPE / Bad-3 (n
 0.865 / 0.905, 1 / (1 + std) 0.836 / 0.885. exp(-H) at t = 0.3 keeps 93.7% / 95.3% of the estimates at
 1.20 / 0.82 px EPE and 5.5 / 4.1% Bad-3 (all: 1.64 / 1.10 px, 9.2 / 6.9%); the mass within +-1 at t = 0.1 kept
 87.7% / 94.2% at 1.69 / 1.08 px, worse than all on the real scene (measured with it patched back in).
+2026-12-25, v1.8: bimodal on 45.9% / 42.6%, 68.8% / 72.4% of them within 1 px; exp(-H) AUC (within 3 px) 0.871 /
+0.908; at t = 0.3 it keeps 93.4% / 95.1% at 1.16 / 0.80 px EPE and 5.2 / 4.0% Bad-3 (all: 1.60 / 1.12 px, 8.7 / 7.0%).
 """
 import sys
 
