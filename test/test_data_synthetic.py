@@ -251,7 +251,7 @@ def test_floor_fraction_adds_a_ground_plane_across_the_left_border():
         assert d.min() >= 0 and d.max() < 96
         border = changed & (np.arange(256)[None] < d)
         assert border.any() and occ[border].all()
-        assert (changed & ~occ).sum() > 0.3 * changed.sum()  # and most of it is seen by the right view
+        assert (changed & ~occ).sum() > 0.3 * changed.sum()  # and the right view sees a good part of it
     assert floors >= 8
     with pytest.raises(ValueError, match="floor_fraction"):
         SyntheticStereo(floor_fraction=-0.1)
